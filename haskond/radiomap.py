@@ -4,8 +4,9 @@
 
 A :class:`RadioMap` holds ``L`` landmarks (metres), ``A`` access points (BSSIDs, lower-case)
 and an ``L x A`` matrix of mean RSS in dBm, NaN where the AP was not heard at a landmark;
-optionally the per-cell standard deviation (dB) and sample count. The JSON file format is
-documented in ``docs/radio-map.md``.
+optionally the per-cell standard deviation (dB), the detection count per landmark and AP and the
+number of scans taken at each landmark (so that "not heard in 19 of 20 scans" is known). The
+JSON file format is documented in ``docs/radio-map.md``.
 
 Nearest-landmark lookup (the paper's eq. 6) is answered in O(1) per query point by
 :class:`NearestLandmarkIndex`: a raster over the map bounds whose cells list every landmark
@@ -30,7 +31,9 @@ from numpy.typing import ArrayLike, NDArray
 from haskond.errors import RadioMapError
 
 FORMAT = "rfkon-radiomap"
-VERSION = 1
+VERSION = 2
+READ_VERSIONS = (1, 2)
+"""Version 2 adds ``n_scans`` per landmark (how many scans the survey took there)."""
 RSS_MIN_DBM = -120.0
 RSS_MAX_DBM = 0.0
 DEFAULT_MARGIN_M = 1.0
@@ -51,14 +54,17 @@ class RadioMap:
         bssids: ``A`` access-point identifiers (normalised to lower case; must be unique).
         rss: ``(L, A)`` mean RSS in dBm within -120..0, NaN where the AP was not heard.
         std: optional ``(L, A)`` standard deviation of the RSS samples, dB (NaN allowed).
-        count: optional ``(L, A)`` number of samples behind each mean (0 where not heard).
+        count: optional ``(L, A)`` number of detections behind each mean (0 where not heard).
+        n_scans: optional ``(L,)`` number of scans taken at each landmark (>= 1, and >= every
+            ``count`` of its row); with ``count`` it gives the detection rate.
         bounds: ``(xmin, ymin, xmax, ymax)`` of the mapped area in metres; default: the
             landmarks' bounding box grown by ``margin_m``. Every landmark must lie inside.
         margin_m: the margin used when ``bounds`` is not given.
 
     Raises:
         RadioMapError: naming the problem (shape mismatch, duplicate BSSID, RSS out of
-        range, no landmarks, non-finite positions, landmark outside the bounds).
+        range, no landmarks, non-finite positions, landmark outside the bounds, more
+        detections than scans).
     """
 
     def __init__(
@@ -70,6 +76,7 @@ class RadioMap:
         count: ArrayLike | None = None,
         bounds: Sequence[float] | None = None,
         margin_m: float = DEFAULT_MARGIN_M,
+        n_scans: ArrayLike | None = None,
     ) -> None:
         pos = _as_float_array(positions, "positions")
         if pos.ndim != 2 or pos.shape[1] != 2:
@@ -114,6 +121,29 @@ class RadioMap:
             if not np.all(np.isfinite(c)) or np.any(c < 0) or np.any(c != np.round(c)):
                 raise RadioMapError("count must hold non-negative whole numbers")
             self._count = _frozen(c.astype(np.int64))
+        self._n_scans = None
+        if n_scans is not None:
+            ns = np.asarray(n_scans, dtype=np.float64).reshape(-1)
+            if ns.shape != (n_landmarks,):
+                raise RadioMapError(f"n_scans must hold one number per landmark ({n_landmarks})")
+            if not np.all(np.isfinite(ns)) or np.any(ns < 1) or np.any(ns != np.round(ns)):
+                raise RadioMapError("n_scans must hold whole numbers >= 1")
+            self._n_scans = _frozen(ns.astype(np.int64))
+            if self._count is not None:
+                over = self._count > self._n_scans[:, None]
+                if np.any(over):
+                    i, j = (int(v) for v in np.argwhere(over)[0])
+                    raise RadioMapError(
+                        f"count {int(self._count[i, j])} at landmark {i}, AP {names[j]} exceeds "
+                        f"the {int(self._n_scans[i])} scans taken there"
+                    )
+            if self._count is not None:
+                bad = (self._count == 0) & heard
+                if np.any(bad):
+                    i, j = (int(v) for v in np.argwhere(bad)[0])
+                    raise RadioMapError(
+                        f"landmark {i}, AP {names[j]} has an RSS but a detection count of 0"
+                    )
         lo = pos.min(axis=0)
         hi = pos.max(axis=0)
         if bounds is None:
@@ -168,6 +198,20 @@ class RadioMap:
         return self._count
 
     @property
+    def n_scans(self) -> NDArray[np.int64] | None:
+        """``(L,)`` scans taken at each landmark, or None when unknown (version-1 maps)."""
+        return self._n_scans
+
+    def detection_rate(self) -> FloatArray | None:
+        """``(L, A)`` fraction of a landmark's scans that detected each AP (allocates).
+
+        None unless both ``count`` and ``n_scans`` are known.
+        """
+        if self._count is None or self._n_scans is None:
+            return None
+        return self._count / self._n_scans[:, None]
+
+    @property
     def bounds(self) -> tuple[float, float, float, float]:
         """``(xmin, ymin, xmax, ymax)`` of the mapped area, metres."""
         return self._bounds
@@ -214,6 +258,7 @@ class RadioMap:
             and _same(self._rss, other._rss)
             and _same(self._std, other._std)
             and _same(self._count, other._count)
+            and _same(self._n_scans, other._n_scans)
         )
 
     __hash__ = None  # type: ignore[assignment]
@@ -240,6 +285,8 @@ class RadioMap:
                 lm["std"] = _nan_to_none(self._std[i])
             if self._count is not None:
                 lm["count"] = [int(c) for c in self._count[i]]
+            if self._n_scans is not None:
+                lm["n_scans"] = int(self._n_scans[i])
             doc["landmarks"].append(lm)
         return doc
 
@@ -250,8 +297,9 @@ class RadioMap:
             raise RadioMapError("a radio map document must be a JSON object")
         if doc.get("format") != FORMAT:
             raise RadioMapError(f"not a radio map: format is {doc.get('format')!r}, not {FORMAT!r}")
-        if doc.get("version") != VERSION:
-            raise RadioMapError(f"unsupported radio map version {doc.get('version')!r}")
+        version = doc.get("version")
+        if version not in READ_VERSIONS or isinstance(version, bool):
+            raise RadioMapError(f"unsupported radio map version {version!r}")
         for key in ("bssids", "landmarks"):
             if not isinstance(doc.get(key), list):
                 raise RadioMapError(f"radio map field {key!r} must be a list")
@@ -262,10 +310,14 @@ class RadioMap:
         dicts = [lm for lm in landmarks if isinstance(lm, dict)]
         has_std = all("std" in lm for lm in dicts)
         has_count = all("count" in lm for lm in dicts)
-        for key, every in (("std", has_std), ("count", has_count)):
+        has_scans = version >= 2 and all("n_scans" in lm for lm in dicts)
+        keys = [("std", has_std), ("count", has_count)]
+        if version >= 2:
+            keys.append(("n_scans", has_scans))
+        for key, every in keys:
             if not every and any(key in lm for lm in dicts):
                 raise RadioMapError(f"{key!r} must be given for every landmark or for none")
-        pos, rss, std, cnt = [], [], [], []
+        pos, rss, std, cnt, scans = [], [], [], [], []
         for i, lm in enumerate(landmarks):
             if not isinstance(lm, dict):
                 raise RadioMapError(f"landmark {i} must be an object")
@@ -276,6 +328,10 @@ class RadioMap:
                     std.append(_none_to_nan(lm["std"], a, f"landmark {i} std"))
                 if has_count:
                     cnt.append(_none_to_nan(lm["count"], a, f"landmark {i} count"))
+                if has_scans:
+                    if isinstance(lm["n_scans"], bool) or not isinstance(lm["n_scans"], int):
+                        raise TypeError(f"n_scans must be a whole number, got {lm['n_scans']!r}")
+                    scans.append(lm["n_scans"])
             except (KeyError, TypeError, ValueError) as err:
                 raise RadioMapError(f"landmark {i} is malformed: {err}") from err
         if not all(isinstance(b, str) for b in doc["bssids"]):
@@ -288,6 +344,7 @@ class RadioMap:
             std=np.array(std, dtype=np.float64) if has_std else None,
             count=np.array(cnt, dtype=np.float64) if has_count else None,
             bounds=bounds,
+            n_scans=np.array(scans, dtype=np.float64) if has_scans else None,
         )
 
     def save(self, path: str | Path) -> None:
@@ -323,9 +380,10 @@ class RadioMap:
         """Build a map from raw survey samples.
 
         ``positions`` ``(S, 2)`` metres and ``rss`` ``(S, A)`` dBm (NaN = not detected), one
-        row per scan. Rows at the same position are one landmark; per AP the mean, standard
-        deviation (ddof 0) and count of the *detected* values only. APs never detected are
-        dropped when ``drop_unheard``. Other keyword arguments go to :class:`RadioMap`.
+        row per scan. Rows at the same position are one landmark, and their number is the
+        landmark's ``n_scans``; per AP the mean, standard deviation (ddof 0) and count of the
+        *detected* values only. APs never detected are dropped when ``drop_unheard``. Other
+        keyword arguments go to :class:`RadioMap`.
         """
         pos = _as_float_array(positions, "positions").reshape(-1, 2)
         values = _as_float_array(rss, "rss")
@@ -353,6 +411,7 @@ class RadioMap:
         mean[count == 0] = np.nan
         std = np.sqrt(var)
         std[count == 0] = np.nan
+        n_scans = np.bincount(inverse, minlength=n_l)
         keep = count.sum(axis=0) > 0 if drop_unheard else np.ones(n_a, dtype=bool)
         if not np.any(keep):
             raise RadioMapError("no AP was detected in any sample")
@@ -362,6 +421,7 @@ class RadioMap:
             mean[:, keep],
             std=std[:, keep],
             count=count[:, keep],
+            n_scans=kwargs.pop("n_scans", n_scans),
             **kwargs,
         )
 
@@ -369,15 +429,19 @@ class RadioMap:
     def from_csv_text(cls, text: str, **kwargs: Any) -> RadioMap:
         """Build a map from CSV text: one row per (landmark, AP) reading.
 
-        Header ``x_m,y_m,bssid,rss_dbm`` (further columns ignored). Several rows for one
-        landmark and AP are samples: their mean, std and count are taken. Landmarks are the
-        distinct ``(x_m, y_m)`` pairs. Other keyword arguments go to :class:`RadioMap`.
+        Header ``x_m,y_m,bssid,rss_dbm`` and optionally ``scan`` (further columns ignored).
+        With a ``scan`` column, rows with the same ``(x_m, y_m, scan)`` are one scan: the map
+        knows how many scans were taken at each landmark (``n_scans``) and so how often each
+        AP was missed. Without it, every row is its own sample, ``count`` is the number of
+        rows, and ``n_scans`` is unknown. Landmarks are the distinct ``(x_m, y_m)`` pairs.
+        Other keyword arguments go to :class:`RadioMap`.
         """
         reader = csv.DictReader(io.StringIO(text))
         need = {"x_m", "y_m", "bssid", "rss_dbm"}
         if reader.fieldnames is None or not need <= set(reader.fieldnames):
             raise RadioMapError(f"CSV radio map needs the columns {sorted(need)}")
-        rows: list[tuple[float, float, str, float]] = []
+        by_scan = "scan" in reader.fieldnames
+        rows: list[tuple[float, float, str, float, str]] = []
         for lineno, row in enumerate(reader, start=2):
             try:
                 rows.append(
@@ -386,20 +450,34 @@ class RadioMap:
                         float(row["y_m"]),
                         normalize_bssid(row["bssid"] or ""),
                         float(row["rss_dbm"]),
+                        (row["scan"] or "").strip() if by_scan else str(lineno),
                     )
                 )
             except (TypeError, ValueError) as err:
                 raise RadioMapError(f"CSV line {lineno}: {err}") from err
             if not rows[-1][2]:
                 raise RadioMapError(f"CSV line {lineno}: empty bssid")
+            if not rows[-1][4]:
+                raise RadioMapError(f"CSV line {lineno}: empty scan")
         if not rows:
             raise RadioMapError("CSV radio map has no rows")
         names = sorted({r[2] for r in rows})
         col = {b: i for i, b in enumerate(names)}
-        sample = np.full((len(rows), len(names)), np.nan)
-        for i, r in enumerate(rows):
+        scan_row: dict[tuple[float, float, str], int] = {}
+        for r in rows:
+            scan_row.setdefault((r[0], r[1], r[4]), len(scan_row))
+        sample = np.full((len(scan_row), len(names)), np.nan)
+        for r in rows:
+            i = scan_row[(r[0], r[1], r[4])]
+            if not np.isnan(sample[i, col[r[2]]]):
+                raise RadioMapError(
+                    f"CSV: AP {r[2]} read twice in scan {r[4]!r} at ({r[0]}, {r[1]})"
+                )
             sample[i, col[r[2]]] = r[3]
-        return cls.from_samples(np.array([(r[0], r[1]) for r in rows]), names, sample, **kwargs)
+        where = np.array([(k[0], k[1]) for k in scan_row], dtype=np.float64)
+        if not by_scan:
+            kwargs.setdefault("n_scans", None)
+        return cls.from_samples(where, names, sample, **kwargs)
 
     @classmethod
     def from_csv(cls, path: str | Path, **kwargs: Any) -> RadioMap:

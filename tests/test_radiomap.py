@@ -46,6 +46,14 @@ def test_basic_properties_and_defaults() -> None:
         ({"count": [[1, 2], [3, 4], [5, 0.5]]}, "whole numbers"),
         ({"bounds": (0, 0, 1, 1)}, "outside the bounds"),
         ({"bounds": (0, 0, 0, 1)}, "non-empty"),
+        ({"n_scans": [1, 2]}, "one number per landmark"),
+        ({"n_scans": [1, 0, 2]}, "whole numbers >= 1"),
+        ({"n_scans": [1, 1.5, 2]}, "whole numbers >= 1"),
+        (
+            {"count": [[1, 1], [3, 1], [1, 1]], "n_scans": [2, 2, 2]},
+            "count 3 at landmark 1, AP a exceeds the 2 scans",
+        ),
+        ({"count": [[1, 1], [0, 1], [1, 1]], "n_scans": [2, 2, 2]}, "detection count of 0"),
     ],
 )
 def test_validation_names_the_problem(kwargs: dict[str, object], message: str) -> None:
@@ -74,7 +82,7 @@ def test_json_round_trip_is_exact(tmp_path: Path) -> None:
     assert back.bounds == m.bounds
     assert np.array_equal(back.positions, m.positions)  # bit for bit
     doc = json.loads(path.read_text())
-    assert doc["format"] == "rfkon-radiomap" and doc["version"] == 1
+    assert doc["format"] == "rfkon-radiomap" and doc["version"] == 2
     assert doc["landmarks"][0]["rss"].count(None) == int(np.isnan(rss[0]).sum())
 
 
@@ -127,6 +135,49 @@ def test_from_samples_groups_positions_and_drops_unheard_aps() -> None:
     assert m.std is not None and m.std[0, 0] == pytest.approx(math.sqrt(8 / 3))
     assert m.count is not None and m.count.tolist() == [[3, 1], [1, 2]]
     assert m.rss[1, 1] == pytest.approx(-81.0)
+    assert m.n_scans is not None and m.n_scans.tolist() == [3, 2]
+    rate = m.detection_rate()
+    assert rate is not None and rate.tolist() == [[1.0, 1 / 3], [0.5, 1.0]]
+
+
+def test_version_2_round_trip_keeps_scans_and_version_1_still_loads(tmp_path: Path) -> None:
+    m = RadioMap.from_samples(
+        [[0, 0], [0, 0], [4, 0]], ["a", "b"], [[-40, np.nan], [-41, -70], [-60, -65]]
+    )
+    path = tmp_path / "v2.json"
+    m.save(path)
+    doc = json.loads(path.read_text())
+    assert [lm["n_scans"] for lm in doc["landmarks"]] == [2, 1]
+    assert RadioMap.load(path) == m
+    doc["version"] = 1  # a version-1 file has no n_scans: the field is not read
+    path.write_text(json.dumps(doc))
+    old = RadioMap.load(path)
+    assert old.n_scans is None and old.detection_rate() is None
+    assert np.array_equal(old.count, m.count)  # type: ignore[arg-type]
+    doc["version"] = 2
+    del doc["landmarks"][0]["n_scans"]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(RadioMapError, match="'n_scans' must be given for every landmark"):
+        RadioMap.load(path)
+
+
+def test_csv_with_scan_column_counts_scans_and_misses() -> None:
+    text = (
+        "x_m,y_m,bssid,rss_dbm,scan\n"
+        "0,0,aa:00:00:00:00:01,-40,s1\n"
+        "0,0,aa:00:00:00:00:02,-70,s1\n"
+        "0,0,aa:00:00:00:00:01,-44,s2\n"
+        "0,0,aa:00:00:00:00:01,-42,s3\n"
+        "3,0,aa:00:00:00:00:02,-60,s1\n"
+    )
+    m = RadioMap.from_csv_text(text)
+    assert m.n_scans is not None and m.n_scans.tolist() == [3, 1]
+    assert m.count is not None and m.count.tolist() == [[3, 1], [0, 1]]
+    assert m.rss[0, 0] == pytest.approx(-42.0)
+    with pytest.raises(RadioMapError, match="read twice in scan 's1'"):
+        RadioMap.from_csv_text(text + "0,0,aa:00:00:00:00:02,-71,s1\n")
+    plain = RadioMap.from_csv_text(text.replace(",scan", ",note"))
+    assert plain.n_scans is None  # without scan ids the number of scans is unknown
 
 
 def test_csv_import() -> None:
