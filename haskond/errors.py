@@ -1,4 +1,7 @@
-"""The one exception tree of haskond. Each I/O boundary translates its errors into these."""
+"""The one exception tree of haskond. Each I/O boundary translates its errors into these.
+
+[P] pure.
+"""
 
 
 class HaskondError(Exception):
