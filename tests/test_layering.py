@@ -8,7 +8,7 @@
   ``os.environ`` (nothing of ``os`` but path arithmetic), no file methods (``read_text``...),
   no ``datetime.now()``/``utcnow()``/``today()``, no ``numpy.random`` global functions (a
   ``Generator`` from ``default_rng(seed)`` is the one way), and imports only pure modules of
-  the project. ``logging`` is allowed: handlers are set up by the I/O shell.
+  the project. ``logging.getLogger`` is allowed; handlers are set up by the I/O shell.
   File objects a caller opened and passes in (``sessionlog.SessionWriter``) are injected I/O,
   like an injected ``sleep``: calling their ``write`` is allowed.
 * ``ALLOWED`` names each exception (module, function, name) with its reason; an entry that no
@@ -47,7 +47,8 @@ IO_ROOTS = _words(
     webbrowser"""
 )
 BUILTINS_FORBIDDEN = frozenset(
-    f"builtins.{n}" for n in ("open", "print", "input", "exec", "eval", "breakpoint")
+    f"builtins.{n}"
+    for n in ("open", "print", "input", "exec", "eval", "breakpoint", "exit", "quit")
 )
 # Of os and sys, only what computes and reads no process or filesystem state.
 OS_PURE = _words(
@@ -68,7 +69,8 @@ DATETIME_CLOCK = frozenset(
 )
 OTHER_FORBIDDEN = _words(
     """io.open io.open_code io.FileIO pathlib.Path.cwd pathlib.Path.home uuid.uuid1
-    uuid.uuid4 importlib.reload"""
+    uuid.uuid4 importlib.reload logging.basicConfig logging.FileHandler
+    logging.StreamHandler logging.handlers"""
 )
 # Methods that touch the filesystem whatever the receiver (``Path(p).read_text()``).
 FS_METHODS = _words(
@@ -477,6 +479,10 @@ PLANTED = {
     "io.open": ("import io\nf = io.open('f')", "io.open"),
     "sys.stdout": ("import sys\nsys.stdout.write('x')", "sys.stdout.write"),
     "uuid4": ("import uuid\nx = uuid.uuid4()", "uuid.uuid4"),
+    "exit": ("exit(1)", "builtins.exit"),
+    "sys.exit": ("import sys\nsys.exit(1)", "sys.exit"),
+    "logging.basicConfig": ("import logging\nlogging.basicConfig()", "logging.basicConfig"),
+    "FileHandler": ("from logging import FileHandler", "logging.FileHandler"),
 }
 
 CLEAN = '''\
