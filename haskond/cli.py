@@ -239,6 +239,11 @@ def _replay_summary(
         f"{flt['updates']} updates; failures: {errors}"
     )
     lines.append(
+        f"  scan timing: {core['stale_scans']} stale scans, {core['stale_bss']} stale "
+        f"readings skipped, {core['late_scans']} late; largest lag "
+        f"{core['scan_lag_ms_max']} ms"
+    )
+    lines.append(
         f"  filter: {flt['resamples']} resamples, {flt['injected']} particles injected, "
         f"{flt['unknown_bssids']} unknown BSSIDs; log: {read_stats.records} records, "
         f"{read_stats.unknown_src} unknown sources, {read_stats.truncated} truncated"

@@ -5,16 +5,22 @@ the filter's own seeded generator, so a session log replays to the same records
 (``docs/replay.md``).
 
 :class:`Localizer` owns a :class:`~haskond.dsk.FrameParser`, a
-:class:`~haskond.odometry.DiffDrive` and a :class:`~haskond.filter.ParticleFilter`:
+:class:`~haskond.odometry.DiffDrive` and a :class:`~haskond.filter.ParticleFilter`.
+The filter lives at the time of the last measurement it applied; the odometry after that
+time waits in a short, bounded history of timestamped increments:
 
-* ``DskBytes`` -> frames -> odometry increments, composed into one pending increment in the
-  robot frame of the pose at the last prediction. ``predict`` runs once just before each
-  scan update, and also early when the pending motion exceeds ``flush_m`` / ``flush_rad``
-  (a long scan gap must not become one huge, badly modelled step).
+* ``DskBytes`` -> frames -> odometry increments, appended to the history. Increments older
+  than ``history_s`` are merged into the oldest entry, which is predicted early once it
+  exceeds ``flush_m`` / ``flush_rad`` (or when the history is full), so a long scan gap
+  never becomes one huge, badly modelled step and memory stays fixed.
 * ``IwText`` -> :func:`~haskond.wifi.scan_from_iw` -> :class:`~haskond.wifi.Scan`; a failed
-  run is counted by kind and logged, never raised; a scan with no AP the map knows is no
-  measurement (nothing is predicted or published). Otherwise predict(pending), update,
-  estimate -> one :class:`PoseRecord`.
+  run is counted by kind and logged, never raised. Readings older than the previous applied
+  scan (iw's ``last seen`` ages) and scans identical to the previous one are stale: skipped
+  and counted. A scan with no fresh AP the map knows is no measurement. Otherwise the
+  scan's measurement time is placed from its start/end times and the readings' ages
+  (``lag_compensation``); the filter predicts the history up to that time (steps of at
+  most ``flush_m`` / ``flush_rad``), updates, and the record's pose is the estimate
+  carried forward by the odometry after the measurement: one :class:`PoseRecord`.
 * ``Truth`` -> remembered; attached to the next record when at most ``max_truth_age_s`` old.
 """
 
@@ -23,6 +29,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections import deque
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
@@ -36,7 +43,7 @@ from haskond.filter import ParticleFilter
 from haskond.odometry import DiffDrive, RobotGeometry, compose
 from haskond.pose import Pose
 from haskond.radiomap import RadioMap
-from haskond.wifi import scan_from_iw
+from haskond.wifi import Scan, scan_from_iw
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +53,17 @@ FLUSH_RAD = 0.5
 """Pending rotation (rad) that triggers a prediction without waiting for a scan."""
 MAX_TRUTH_AGE_S = 1.0
 """A truth pose older than this (s) is not attached to a record."""
+HISTORY_S = 5.0
+"""Odometry kept at full resolution behind the newest increment (s): the oldest scan reading
+that can still be placed exactly (an iw run takes 2-4 s)."""
+HISTORY_LEN = 512
+"""Most odometry increments kept (50 Hz x 5 s = 250); beyond it the oldest are merged."""
+STALE_SLACK_S = 0.05
+"""A reading iw last saw no later than this after the previous applied scan's end (s) is
+stale: it covers the delay from iw's dump to the stamp and the kernel's jiffy rounding."""
+
+Motion = tuple[float, float, float]  # dx_m, dy_m, dtheta_rad in the robot frame
+_ZERO: Motion = (0.0, 0.0, 0.0)
 
 Publish = Literal["scan", "predict"]
 
@@ -54,10 +72,12 @@ Publish = Literal["scan", "predict"]
 class PoseRecord:
     """One published estimate: what ``haskond replay`` writes, one JSON object a line.
 
-    ``t_s`` is the time of the event that produced it (the scan's), ``scan_aps`` the APs with
-    a dBm reading in the scan, ``matched_aps`` those the radio map knows (0 for a record
-    published after an odometry-only prediction), ``truth`` the latest ground truth
-    ``(x_m, y_m, theta_rad)`` when recent enough, else None.
+    ``t_s`` is the time of the event that produced it (the scan's end) and the time the
+    pose is for; ``t_meas_s`` the time the scan's readings were placed at (None for a
+    record published after an odometry-only prediction); ``scan_aps`` the APs with a fresh
+    dBm reading in the scan, ``matched_aps`` those the radio map knows (0 after an
+    odometry-only prediction), ``truth`` the latest ground truth ``(x_m, y_m, theta_rad)``
+    when recent enough, else None.
     """
 
     t_s: float
@@ -65,6 +85,7 @@ class PoseRecord:
     scan_aps: int
     matched_aps: int
     truth: tuple[float, float, float] | None = None
+    t_meas_s: float | None = None
 
     def error_m(self) -> float | None:
         """Distance from the estimate to the truth, metres; None without truth."""
@@ -76,6 +97,7 @@ class PoseRecord:
         """JSON-ready dict: ``t``, the pose fields of :meth:`Pose.to_dict`, ``aps``, ``truth``."""
         d = self.pose.to_dict()
         d["t"] = self.t_s
+        d["t_meas"] = self.t_meas_s
         d["aps"] = {"heard": self.scan_aps, "matched": self.matched_aps}
         d["truth"] = (
             None
@@ -102,8 +124,13 @@ class CoreStats:
     scans_unmatched: int = 0  # scans with readings, none of an AP the map knows
     scan_failures: int = 0  # iw runs that failed (sum of scan_errors)
     scan_errors: dict[str, int] = field(default_factory=dict)  # failure class name -> count
+    stale_scans: int = 0  # scans skipped: identical to the previous one, or no fresh reading
+    stale_bss: int = 0  # readings skipped as already used (last seen before the last scan)
+    late_scans: int = 0  # scans measured before the filter's time: applied at its time
+    scan_lag_ms_max: int = 0  # largest scan end - measurement time seen (ms)
     predicts: int = 0  # predictions made (scan updates + early flushes)
-    flushes: int = 0  # predictions made early because the pending motion was large
+    flushes: int = 0  # predictions made early: old history motion over flush_m / flush_rad
+    history_merges: int = 0  # history entries merged into an older one (age or capacity)
     records: int = 0  # pose records returned
     records_with_truth: int = 0
 
@@ -126,11 +153,18 @@ class Localizer:
         max_scan_age_ms: drop BSS records whose ``last seen`` is older (None: keep all).
         publish: ``"scan"`` returns a record per scan update; ``"predict"`` also one after
             each early (large-motion) prediction.
-        flush_m, flush_rad: the early-prediction thresholds on the pending motion.
+        flush_m, flush_rad: the largest motion predicted in one step (m, rad).
         max_truth_age_s: how old a truth pose may be to be attached to a record.
+        lag_compensation: apply a scan at the time its readings were taken (True) or at
+            the time iw returned (False: the robot is assumed to stand still while it scans).
+        skip_stale: skip readings iw last saw before the previous applied scan, and scans
+            identical to the previous one (True), or use them again (False). Counted either
+            way only when skipped.
+        history_s, history_len: the odometry history (s behind the newest increment, most
+            entries; fixed memory).
 
-    :meth:`handle` never raises on input data: bad bytes, failed scans and unknown APs are
-    counted (:attr:`stats`) and logged.
+    :meth:`handle` never raises on input data: bad bytes, failed scans, stale readings and
+    unknown APs are counted (:attr:`stats`) and logged.
     """
 
     def __init__(
@@ -146,11 +180,17 @@ class Localizer:
         flush_m: float = FLUSH_M,
         flush_rad: float = FLUSH_RAD,
         max_truth_age_s: float = MAX_TRUTH_AGE_S,
+        lag_compensation: bool = True,
+        skip_stale: bool = True,
+        history_s: float = HISTORY_S,
+        history_len: int = HISTORY_LEN,
     ) -> None:
         if publish not in ("scan", "predict"):
             raise ValueError(f"publish must be 'scan' or 'predict', got {publish!r}")
         if not (flush_m > 0 and flush_rad > 0):
             raise ValueError("flush_m and flush_rad must be > 0")
+        if not (history_s >= 0 and math.isfinite(history_s)) or int(history_len) < 2:
+            raise ValueError("history_s must be >= 0 and finite, history_len >= 2")
         self.map = radio_map
         self.geometry = geometry
         self.parser = FrameParser()
@@ -161,23 +201,46 @@ class Localizer:
         self.flush_m = float(flush_m)
         self.flush_rad = float(flush_rad)
         self.max_truth_age_s = float(max_truth_age_s)
+        self.lag_compensation = bool(lag_compensation)
+        self.skip_stale = bool(skip_stale)
+        self.history_s = float(history_s)
         self.core_stats = CoreStats()
         self._known = frozenset(radio_map.bssids)
-        self._pending = (0.0, 0.0, 0.0)
+        # (t_end_s, dx_m, dy_m, dtheta_rad): entry i covers (end of entry i-1, t_end_s];
+        # the first starts at self._t_filter. Bounded: full means merge, never drop.
+        self._hist: deque[tuple[float, float, float, float]] = deque(maxlen=int(history_len))
+        self._t_filter: float | None = None  # time the filter's belief is for
         self._truth: Truth | None = None
+        self._last_scan_t: float | None = None  # end time of the last applied scan
+        self._last_rss: dict[str, float] | None = None  # readings of the last parsed scan
 
     # -- state ------------------------------------------------------------------------------
 
     @property
-    def pending_motion(self) -> tuple[float, float, float]:
+    def pending_motion(self) -> Motion:
         """Odometry not yet predicted: ``(dx_m, dy_m, dtheta_rad)`` in the robot frame of the
-        pose at the last prediction."""
-        return self._pending
+        pose at the filter's time (the history composed)."""
+        p = _ZERO
+        for _, dx, dy, dth in self._hist:
+            p = compose(p, (dx, dy, dth))
+        return p
+
+    @property
+    def history_size(self) -> int:
+        """Odometry increments held now (at most ``history_len``)."""
+        return len(self._hist)
+
+    @property
+    def filter_time_s(self) -> float | None:
+        """The time the filter's belief is for (the last applied measurement or early
+        prediction); None before any odometry or scan."""
+        return self._t_filter
 
     @property
     def stats(self) -> dict[str, dict[str, Any]]:
         """Every counter, by part: ``dsk`` (parser), ``odometry``, ``filter``, ``core``
-        (events, scans, scan failures by kind, predictions, records). Plain, JSON-ready."""
+        (events, scans, stale and late scans, scan failures by kind, predictions, records).
+        Plain, JSON-ready."""
         return {
             "dsk": self.parser.stats.as_dict(),
             "odometry": self.odometry.stats.as_dict(),
@@ -208,20 +271,84 @@ class Localizer:
         for event in events:
             yield from self.handle(event)
 
+    # -- odometry ---------------------------------------------------------------------------
+
     def _on_dsk(self, event: DskBytes) -> list[PoseRecord]:
-        out: list[PoseRecord] = []
         step = self.odometry.step
-        for frame in self.parser.feed(event.data):
-            delta = step(frame)
-            if delta is None:
-                continue
-            self._pending = p = compose(self._pending, delta)
-            if math.hypot(p[0], p[1]) > self.flush_m or abs(p[2]) > self.flush_rad:
-                self.core_stats.flushes += 1
-                self._predict()
-                if self.publish == "predict":
-                    out.append(self._record(event.t_s, 0, 0))
-        return out
+        deltas = [d for d in map(step, self.parser.feed(event.data)) if d is not None]
+        if not deltas:
+            return []
+        # The chunk was read at t_s: its last frame is placed there, earlier ones back by
+        # the DSK's own frame intervals (never before what the history already holds).
+        hist = self._hist
+        floor = hist[-1][0] if hist else self._t_filter
+        t = event.t_s
+        times = [0.0] * len(deltas)
+        for i in range(len(deltas) - 1, -1, -1):
+            times[i] = t
+            t -= deltas[i].dt_s
+        if self._t_filter is None:
+            self._t_filter = t
+            floor = t
+        flushed = False
+        for ti, d in zip(times, deltas, strict=True):
+            if floor is not None and ti < floor:
+                ti = floor
+            floor = ti
+            if len(hist) == hist.maxlen:  # full: merge the two oldest, never drop motion
+                self._merge_oldest()
+            hist.append((ti, d.dx_m, d.dy_m, d.dtheta_rad))
+        horizon = event.t_s - self.history_s
+        while len(hist) >= 2 and hist[1][0] < horizon:
+            self._merge_oldest()
+        while hist and hist[0][0] < horizon and self._big(hist[0][1:]):
+            t0, dx, dy, dth = hist.popleft()
+            self.core_stats.flushes += 1
+            self._predict((dx, dy, dth))
+            self._t_filter = t0
+            flushed = True
+        if flushed and self.publish == "predict":
+            return [self._record(event.t_s, 0, 0, None)]
+        return []
+
+    def _merge_oldest(self) -> None:
+        hist = self._hist
+        _, dx0, dy0, dth0 = hist.popleft()
+        t1, dx1, dy1, dth1 = hist.popleft()
+        hist.appendleft((t1, *compose((dx0, dy0, dth0), (dx1, dy1, dth1))))
+        self.core_stats.history_merges += 1
+
+    def _big(self, m: tuple[float, ...]) -> bool:
+        return math.hypot(m[0], m[1]) > self.flush_m or abs(m[2]) > self.flush_rad
+
+    def _advance_to(self, t_s: float) -> None:
+        """Predict the history up to ``t_s`` (steps of at most flush_m / flush_rad, and one
+        step in any case: even a zero one keeps a standing robot's particles diverse)."""
+        hist = self._hist
+        chunk = _ZERO
+        t_f = self._t_filter
+        while hist and hist[0][0] <= t_s:
+            t1, dx, dy, dth = hist.popleft()
+            chunk = compose(chunk, (dx, dy, dth))
+            t_f = t1
+            if self._big(chunk) and hist and hist[0][0] <= t_s:
+                self._predict(chunk)
+                chunk = _ZERO
+        if hist and t_f is not None and t_f < t_s:  # t_s falls inside the next increment
+            t1, dx, dy, dth = hist[0]
+            f = (t_s - t_f) / (t1 - t_f)
+            head = (f * dx, f * dy, f * dth)  # a fraction f of the arc, to first order
+            hist[0] = (t1, *between(head, (dx, dy, dth)))
+            chunk = compose(chunk, head)
+            t_f = t_s
+        self._predict(chunk)
+        self._t_filter = t_s if t_f is None else max(t_f, t_s)
+
+    def _predict(self, m: Motion) -> None:
+        self.core_stats.predicts += 1
+        self.filter.predict(m[0], m[1], m[2])
+
+    # -- scans ------------------------------------------------------------------------------
 
     def _on_iw(self, event: IwText) -> list[PoseRecord]:
         st = self.core_stats
@@ -240,34 +367,118 @@ class Localizer:
             )
             return []
         st.scans += 1
-        rss = scan.rss()
-        if not rss:
+        raw = scan.rss()
+        if not raw:
             st.scans_empty += 1
             log.info("t=%.3f: empty scan (%d records): no measurement", event.t_s, len(scan.bss))
             return []
-        matched = sum(1 for b in rss if b in self._known or b.strip().lower() in self._known)
-        if matched == 0:
+        identical = raw == self._last_rss
+        self._last_rss = raw
+        if self.skip_stale and identical:
+            st.stale_scans += 1
+            st.stale_bss += len(raw)
+            log.info("t=%.3f: scan identical to the previous one: stale, skipped", event.t_s)
+            return []
+        rss, times = self._fresh(event, scan)
+        if not rss:
+            st.stale_scans += 1
+            log.info("t=%.3f: no reading newer than the previous scan: skipped", event.t_s)
+            return []
+        matched = [b for b in rss if b in self._known or b.strip().lower() in self._known]
+        if not matched:
             st.scans_unmatched += 1
             log.info("t=%.3f: scan of %d APs, none in the map: no measurement", event.t_s, len(rss))
             return []
-        self._predict()
+        t_meas = self._measurement_time(event, [times[b] for b in matched])
+        if self._t_filter is not None and t_meas < self._t_filter:
+            st.late_scans += 1
+            log.debug("t=%.3f: scan measured at %.3f, before the filter's time", event.t_s, t_meas)
+            t_meas = self._t_filter
+        st.scan_lag_ms_max = max(st.scan_lag_ms_max, round((event.t_s - t_meas) * 1000.0))
+        self._advance_to(t_meas)
         self.filter.update(rss)
-        return [self._record(event.t_s, len(rss), matched)]
+        self._last_scan_t = event.t_s
+        return [self._record(event.t_s, len(rss), len(matched), t_meas)]
 
-    def _predict(self) -> None:
-        dx, dy, dth = self._pending
-        self._pending = (0.0, 0.0, 0.0)
-        self.core_stats.predicts += 1
-        self.filter.predict(dx, dy, dth)
+    def _fresh(self, event: IwText, scan: Scan) -> tuple[dict[str, float], dict[str, float]]:
+        """The scan's fresh readings (BSSID -> dBm, strongest record of a BSSID) and, for
+        each, when it was taken: ``t_s - last seen``, or the run's middle (its end when the
+        start is unknown) for a record without an age."""
+        t_end = event.t_s
+        t_start = event.t_start_s
+        mid = t_end
+        if t_start is not None and math.isfinite(t_start) and t_start <= t_end:
+            mid = 0.5 * (t_start + t_end)
+        limit = None
+        if self.skip_stale and self._last_scan_t is not None:
+            limit = self._last_scan_t + STALE_SLACK_S
+        rss: dict[str, float] = {}
+        times: dict[str, float] = {}
+        stale = 0
+        for b in scan.bss:
+            s = b.signal_dbm
+            if s is None:
+                continue
+            age = b.last_seen_ms
+            t_read = mid if age is None else t_end - max(age, 0) * 0.001
+            if limit is not None and age is not None and t_read <= limit:
+                stale += 1
+                continue
+            if b.bssid not in rss or s > rss[b.bssid]:
+                rss[b.bssid] = s
+                times[b.bssid] = t_read
+        self.core_stats.stale_bss += stale
+        return rss, times
 
-    def _record(self, t_s: float, scan_aps: int, matched_aps: int) -> PoseRecord:
+    def _measurement_time(self, event: IwText, times: Sequence[float]) -> float:
+        """One time for the whole scan: the mean of its readings' times (the filter applies
+        a scan in one update; the mean minimises the squared timing error at constant
+        speed). Without lag compensation: when iw returned."""
+        if not self.lag_compensation:
+            return event.t_s
+        return min(event.t_s, math.fsum(times) / len(times))
+
+    # -- output -----------------------------------------------------------------------------
+
+    def _record(
+        self, t_s: float, scan_aps: int, matched_aps: int, t_meas_s: float | None
+    ) -> PoseRecord:
         truth = self._truth
         pair: tuple[float, float, float] | None = None
         if truth is not None and 0.0 <= t_s - truth.t_s <= self.max_truth_age_s:
             pair = (truth.x, truth.y, truth.theta)
             self.core_stats.records_with_truth += 1
         self.core_stats.records += 1
-        return PoseRecord(t_s, self.filter.estimate(), scan_aps, matched_aps, pair)
+        pose = ahead(self.filter.estimate(), self.pending_motion, self.map.bounds)
+        return PoseRecord(t_s, pose, scan_aps, matched_aps, pair, t_meas_s)
+
+
+def between(a: Motion, b: Motion) -> Motion:
+    """The increment ``c`` with ``compose(a, c) == b`` (robot-frame increments)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    return c * ex + s * ey, -s * ex + c * ey, b[2] - a[2]
+
+
+def ahead(pose: Pose, motion: Motion, bounds: tuple[float, float, float, float]) -> Pose:
+    """``pose`` carried forward by a robot-frame increment: the point composed with it
+    (clamped into the map ``bounds``, heading wrapped to (-pi, pi]) and the covariance
+    through the composition's Jacobian (the odometry's own noise is not added: over a few
+    seconds it is small next to the filter's spread). Health fields unchanged."""
+    dx, dy, dth = motion
+    if dx == 0.0 and dy == 0.0 and dth == 0.0:
+        return pose
+    c, s = math.cos(pose.theta), math.sin(pose.theta)
+    x0, y0, x1, y1 = bounds
+    x = min(max(pose.x + c * dx - s * dy, x0), x1)
+    y = min(max(pose.y + s * dx + c * dy, y0), y1)
+    theta = math.remainder(pose.theta + dth, 2.0 * math.pi)
+    jac = np.eye(3)
+    jac[0, 2] = -s * dx - c * dy
+    jac[1, 2] = c * dx - s * dy
+    cov = jac @ pose.cov @ jac.T
+    cov[1, 0], cov[2, 0], cov[2, 1] = cov[0, 1], cov[0, 2], cov[1, 2]  # exactly symmetric
+    return Pose(x, y, theta, cov, pose.converged, pose.ess, pose.n_particles, pose.cluster_weight)
 
 
 # --------------------------------------------------------------------------- evaluation

@@ -19,13 +19,20 @@ class DskBytes:
 
 @dataclass(frozen=True, slots=True)
 class IwText:
-    """One run of ``iw``: its exit status, stdout text and stderr text, as captured."""
+    """One run of ``iw``: its exit status, stdout text and stderr text, as captured.
+
+    ``t_s`` is when iw returned (its output is as of then: iw's ``last seen: N ms`` ages
+    count back from it); ``t_start_s`` when it was started (None: not recorded, e.g. a log
+    written before the field existed). A triggered scan takes seconds, so its readings lie
+    between the two (``docs/replay.md``, scan timing).
+    """
 
     t_s: float
     rc: int
     text: str
     stderr: str = ""
     iface: str = ""
+    t_start_s: float | None = None
 
 
 @dataclass(frozen=True, slots=True)

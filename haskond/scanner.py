@@ -182,13 +182,16 @@ class Scanner:
     def capture(self) -> IwText:
         """Run iw once and return its raw result; never parses (the recorder logs this).
 
-        ``t_s`` is the monotonic time iw returned. stdout/stderr bytes that are not UTF-8
-        become ``\\xNN`` escapes. Raises IwNotFound when iw is missing, ScanTimeout when it
-        runs longer than ``timeout_s`` (it is killed), ScanError for other OS errors.
+        ``t_s`` is the monotonic time iw returned, ``t_start_s`` the time it was started
+        (the readings of a triggered scan lie between the two). stdout/stderr bytes that
+        are not UTF-8 become ``\\xNN`` escapes. Raises IwNotFound when iw is missing,
+        ScanTimeout when it runs longer than ``timeout_s`` (it is killed), ScanError for
+        other OS errors.
         """
         argv = self.argv()
         env = dict(os.environ, LC_ALL="C")  # iw's strerror() texts in English
         self.stats.runs += 1
+        t_start_s = self._clock()
         try:
             proc = subprocess.run(
                 argv,
@@ -216,6 +219,7 @@ class Scanner:
             text=proc.stdout.decode("utf-8", "backslashreplace"),
             stderr=proc.stderr.decode("utf-8", "backslashreplace"),
             iface=self.iface,
+            t_start_s=t_start_s,
         )
 
     def scan(self) -> Scan:

@@ -7,7 +7,7 @@ Line 1 is the header, every further line one record::
 
     {"format":"rfkon-session","version":1,"robot":{...},"created":"...","meta":{...}}
     {"t":12.5,"src":"dsk","data":"$ENC,1,20,0,0*7B\\r\\n"}
-    {"t":12.6,"src":"iw","rc":0,"text":"BSS ...","stderr":"","iface":"wlan0"}
+    {"t":12.6,"src":"iw","rc":0,"text":"BSS ...","stderr":"","iface":"wlan0","t_start":10.1}
     {"t":12.6,"src":"truth","x":0.0,"y":0.0,"theta":0.0}
 
 ``data`` is the raw bytes decoded as latin-1 (one character per byte, so any byte string
@@ -128,6 +128,8 @@ def encode_event(event: Event) -> str:
             "stderr": event.stderr,
             "iface": event.iface,
         }
+        if event.t_start_s is not None:  # optional: logs without it stay as they were
+            obj["t_start"] = _finite("t_start", event.t_start_s)
     elif isinstance(event, Truth):
         obj = {
             "t": t,
@@ -173,7 +175,15 @@ def decode_line(line: str | bytes) -> Event:
         rc = obj.get("rc")
         if isinstance(rc, bool) or not isinstance(rc, int):
             raise SessionLogError("iw record: 'rc' must be an integer")
-        return IwText(t, rc, _str(obj, "text"), _str(obj, "stderr", ""), _str(obj, "iface", ""))
+        t_start = obj.get("t_start")
+        return IwText(
+            t,
+            rc,
+            _str(obj, "text"),
+            _str(obj, "stderr", ""),
+            _str(obj, "iface", ""),
+            None if t_start is None else _finite("t_start", t_start),
+        )
     if src == "truth":
         return Truth(
             t,
@@ -307,7 +317,7 @@ def _with_t(event: Event, t_s: float) -> Event:
     if isinstance(event, DskBytes):
         return DskBytes(t_s, event.data)
     if isinstance(event, IwText):
-        return IwText(t_s, event.rc, event.text, event.stderr, event.iface)
+        return IwText(t_s, event.rc, event.text, event.stderr, event.iface, event.t_start_s)
     return Truth(t_s, event.x, event.y, event.theta)
 
 

@@ -229,7 +229,10 @@ def test_demo_counters(paper_map: RadioMap) -> None:
     assert core["scan_errors"] == {"ScanBusy": 3}
     assert core["scans_empty"] == 1
     assert n == core["records"] == core["iw_events"] - 4 == st["filter"]["updates"]
-    assert core["flushes"] >= 1  # the 2 s gaps around failed scans exceed 0.5 m
+    # a scan about every second consumes the odometry history: nothing is old enough to be
+    # predicted early; the demo's last-seen ages (0-400 ms) never reach back to the
+    # previous scan, so nothing is stale or late
+    assert core["flushes"] == core["stale_scans"] == core["stale_bss"] == core["late_scans"] == 0
     assert dsk["bad_checksum"] > 0 and dsk["seq_gap"] > 0 and dsk["bytes_dropped"] > 0
     # both tick counters wrap during the run: seen as ordinary increments
     assert odo["implausible"] == odo["restarts"] == 0
@@ -242,7 +245,7 @@ def test_record_json_form(demo_records: list[PoseRecord]) -> None:
     assert sorted(d) == sorted(
         [
             "t", "x", "y", "theta", "cov", "converged", "ess", "n_particles",
-            "cluster_weight", "aps", "truth",
+            "cluster_weight", "aps", "truth", "t_meas",
         ]
     )  # fmt: skip
     assert len(d["cov"]) == 9 and d["n_particles"] == GOLDEN_PARTICLES
@@ -282,25 +285,43 @@ def test_odometry_is_accumulated_and_predicted_once_per_scan(
     assert len(out) == 1 and calls == [pytest.approx(expected, abs=1e-12)]
     assert small.pending_motion == (0.0, 0.0, 0.0)
     assert small.stats["core"]["predicts"] == small.stats["filter"]["predicts"] == 1
-    small.handle(scan_event(3.5, map_scan(paper_map)))  # no motion: still one predict per scan
+    small.handle(scan_event(3.5, map_scan(paper_map, 41)))  # no motion: one predict per scan
     assert calls[1] == (0.0, 0.0, 0.0)
 
 
 @pytest.mark.parametrize(
     ("v_mps", "omega_radps", "duration_s"),
-    [(0.3, 0.0, 4.0), (0.0, 0.5, 4.0)],
+    [(0.3, 0.0, 10.0), (0.0, 0.5, 10.0)],
     ids=["translation", "rotation"],
 )
 def test_large_motion_is_flushed_without_a_scan(
-    small: Localizer, v_mps: float, omega_radps: float, duration_s: float
+    small: Localizer,
+    v_mps: float,
+    omega_radps: float,
+    duration_s: float,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """1.2 m or 2 rad with no scan: predicted in steps of at most ~0.5 m / 0.5 rad."""
+    """3 m or 5 rad with no scan: the motion older than history_s (5 s) is predicted in
+    steps of at most ~0.5 m / 0.5 rad (plus up to two 20 ms frames: the horizon moves by a
+    frame per event, and float rounding can let two frames in at once); the last 5 s stay
+    pending."""
+    steps: list[tuple[float, float, float]] = []
+    real_predict = small.filter.predict
+    monkeypatch.setattr(small.filter, "predict", lambda *m: (steps.append(m), real_predict(*m))[1])
     for ev in drive(v_mps, omega_radps, duration_s):
         assert small.handle(ev) == []  # publish="scan": a flush publishes nothing
     st = small.stats["core"]
-    assert st["flushes"] == st["predicts"] == small.filter.stats.predicts >= 2
+    assert st["flushes"] == st["predicts"] == small.filter.stats.predicts == len(steps) >= 2
+    for dx, dy, dth in steps:
+        assert math.hypot(dx, dy) <= small.flush_m + 2 * 0.3 / 50 + 1e-9
+        assert abs(dth) <= small.flush_rad + 2 * 0.5 / 50 + 1e-9
     dx, dy, dth = small.pending_motion
-    assert math.hypot(dx, dy) <= small.flush_m and abs(dth) <= small.flush_rad
+    old = (duration_s - small.history_s) * max(v_mps, omega_radps)  # motion beyond 5 s
+    done = sum(math.hypot(a, b) if v_mps else abs(c) for a, b, c in steps)
+    assert done == pytest.approx(old, abs=small.flush_m + 0.02)
+    assert (math.hypot(dx, dy) if v_mps else abs(dth)) == pytest.approx(
+        duration_s * max(v_mps, omega_radps) - done, abs=0.02
+    )
 
 
 def test_publish_predict_returns_a_record_per_flush(paper_map: RadioMap) -> None:
@@ -311,7 +332,7 @@ def test_publish_predict_returns_a_record_per_flush(paper_map: RadioMap) -> None
         filter_options={"model": "nearest"},
         publish="predict",
     )
-    out = [r for ev in drive(0.3, 0.0, 4.0) for r in loc.handle(ev)]
+    out = [r for ev in drive(0.3, 0.0, 10.0) for r in loc.handle(ev)]
     assert len(out) == loc.stats["core"]["flushes"] >= 2
     assert all(r.matched_aps == 0 and r.scan_aps == 0 for r in out)
     with pytest.raises(ValueError, match="publish"):
@@ -369,7 +390,7 @@ def test_truth_is_attached_when_recent(small: Localizer, paper_map: RadioMap) ->
     rss = map_scan(paper_map)
     assert small.handle(Truth(1.0, 4.8, 4.8, 0.1)) == []
     (near,) = small.handle(scan_event(1.9, rss))
-    (far,) = small.handle(scan_event(2.5, rss))  # 1.5 s after the truth
+    (far,) = small.handle(scan_event(2.5, map_scan(paper_map, 41)))  # 1.5 s after the truth
     assert near.truth == (4.8, 4.8, 0.1) and far.truth is None
     assert near.error_m() == pytest.approx(math.hypot(near.pose.x - 4.8, near.pose.y - 4.8))
     assert far.to_dict()["truth"] is None

@@ -121,7 +121,7 @@ def test_dump_mode(fake_iw: FakeIw) -> None:
 def test_capture_is_raw_and_never_parses(fake_iw: FakeIw) -> None:
     fake_iw.program(trigger=[{**BUSY, "stdout": "BSS not parsed\n"}])
     run = scanner().capture()
-    assert run == IwText(12.5, 240, "BSS not parsed\n", BUSY["stderr"], "wlan0")
+    assert run == IwText(12.5, 240, "BSS not parsed\n", BUSY["stderr"], "wlan0", t_start_s=12.5)
 
 
 def test_empty_output_is_an_empty_scan(fake_iw: FakeIw) -> None:
