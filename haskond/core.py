@@ -379,7 +379,7 @@ class Localizer:
             st.stale_bss += len(raw)
             log.info("t=%.3f: scan identical to the previous one: stale, skipped", event.t_s)
             return []
-        rss, times = self._fresh(event, scan)
+        rss, lags = self._fresh(event, scan)
         if not rss:
             st.stale_scans += 1
             log.info("t=%.3f: no reading newer than the previous scan: skipped", event.t_s)
@@ -389,7 +389,7 @@ class Localizer:
             st.scans_unmatched += 1
             log.info("t=%.3f: scan of %d APs, none in the map: no measurement", event.t_s, len(rss))
             return []
-        t_meas = self._measurement_time(event, [times[b] for b in matched])
+        t_meas = self._measurement_time(event, [lags[b] for b in matched])
         if self._t_filter is not None and t_meas < self._t_filter:
             st.late_scans += 1
             log.debug("t=%.3f: scan measured at %.3f, before the filter's time", event.t_s, t_meas)
@@ -402,41 +402,41 @@ class Localizer:
 
     def _fresh(self, event: IwText, scan: Scan) -> tuple[dict[str, float], dict[str, float]]:
         """The scan's fresh readings (BSSID -> dBm, strongest record of a BSSID) and, for
-        each, when it was taken: ``t_s - last seen``, or the run's middle (its end when the
-        start is unknown) for a record without an age."""
+        each, how long before the run's end it was taken (s): its ``last seen`` age, or half
+        the run (0 when the start is unknown) for a record without an age."""
         t_end = event.t_s
         t_start = event.t_start_s
-        mid = t_end
+        half = 0.0
         if t_start is not None and math.isfinite(t_start) and t_start <= t_end:
-            mid = 0.5 * (t_start + t_end)
+            half = 0.5 * (t_end - t_start)
         limit = None
         if self.skip_stale and self._last_scan_t is not None:
             limit = self._last_scan_t + STALE_SLACK_S
         rss: dict[str, float] = {}
-        times: dict[str, float] = {}
+        lags: dict[str, float] = {}
         stale = 0
         for b in scan.bss:
             s = b.signal_dbm
             if s is None:
                 continue
             age = b.last_seen_ms
-            t_read = mid if age is None else t_end - max(age, 0) * 0.001
-            if limit is not None and age is not None and t_read <= limit:
+            lag = half if age is None else max(age, 0) * 0.001
+            if limit is not None and age is not None and t_end - lag <= limit:
                 stale += 1
                 continue
             if b.bssid not in rss or s > rss[b.bssid]:
                 rss[b.bssid] = s
-                times[b.bssid] = t_read
+                lags[b.bssid] = lag
         self.core_stats.stale_bss += stale
-        return rss, times
+        return rss, lags
 
-    def _measurement_time(self, event: IwText, times: Sequence[float]) -> float:
+    def _measurement_time(self, event: IwText, lags_s: Sequence[float]) -> float:
         """One time for the whole scan: the mean of its readings' times (the filter applies
         a scan in one update; the mean minimises the squared timing error at constant
         speed). Without lag compensation: when iw returned."""
         if not self.lag_compensation:
             return event.t_s
-        return min(event.t_s, math.fsum(times) / len(times))
+        return event.t_s - math.fsum(lags_s) / len(lags_s)
 
     # -- output -----------------------------------------------------------------------------
 
