@@ -145,3 +145,34 @@ def test_filter_step_runs_end_to_end() -> None:
         assert r["step_us"] > 0 and r["baseline_step_us"] > 0
         assert r["peak_bytes"] >= 0 and isinstance(r["growth_bytes"], int)
         assert r["filter_array_bytes"] > 0
+
+
+def test_walk_accuracy_runs_end_to_end(capsys: pytest.CaptureFixture[str]) -> None:
+    walk_accuracy = _bench("walk_accuracy")
+    args = ["--seeds", "3", "--duration", "40", "--particles", "200", "--warmup", "10"]
+    assert walk_accuracy.main([*args, "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert set(result) == {"summary", "seeds"}
+    methods = {"fused", "dead_reckoning", "knn", "fused_no_lag_comp"}
+    assert set(result["summary"]) == methods
+    for fig in result["summary"].values():
+        assert set(fig) == {"mean_m", "p95_m"} and 0 <= fig["mean_m"] <= 15
+    seed = result["seeds"]["3"]
+    assert set(seed) == methods | {"fused_beats_both", "n"} and seed["n"] >= 5
+    assert result["summary"]["dead_reckoning"] == seed["dead_reckoning"]  # one seed: pooled
+
+
+def test_replay_speed_runs_end_to_end() -> None:
+    # A subprocess, as it is run: it times `python -m haskond replay` subprocesses itself.
+    args = ["--duration", "60", "--particles", "200", "--json"]
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "replay_speed.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert set(result) == {"realtime_factor"} and set(result["realtime_factor"]) == {"200"}
+    assert result["realtime_factor"]["200"] > 0
