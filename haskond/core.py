@@ -60,7 +60,8 @@ HISTORY_LEN = 512
 """Most odometry increments kept (50 Hz x 5 s = 250); beyond it the oldest are merged."""
 STALE_SLACK_S = 0.05
 """A reading iw last saw no later than this after the previous applied scan's end (s) is
-stale: it covers the delay from iw's dump to the stamp and the kernel's jiffy rounding."""
+stale: it covers the delay from iw's dump to the stamp and the kernel's jiffy rounding
+(capped at the current run's start when that is later than the previous end)."""
 
 Motion = tuple[float, float, float]  # dx_m, dy_m, dtheta_rad in the robot frame
 _ZERO: Motion = (0.0, 0.0, 0.0)
@@ -407,11 +408,14 @@ class Localizer:
         t_end = event.t_s
         t_start = event.t_start_s
         half = 0.0
-        if t_start is not None and math.isfinite(t_start) and t_start <= t_end:
+        started = t_start is not None and math.isfinite(t_start) and t_start <= t_end
+        if started:
             half = 0.5 * (t_end - t_start)
         limit = None
         if self.skip_stale and self._last_scan_t is not None:
             limit = self._last_scan_t + STALE_SLACK_S
+            if started and t_start > self._last_scan_t:  # a run started right after the
+                limit = min(limit, t_start)  # last: what it read since its start is new
         rss: dict[str, float] = {}
         lags: dict[str, float] = {}
         stale = 0

@@ -61,8 +61,9 @@ TOLERANCE = {
 # The robot starts with an unknown pose and heading (global localisation while driving):
 # in the first ~20 scans the posterior is multimodal and the estimate can jump between
 # modes (seen up to 6.3 m off for one scan on 4 of 16 seeds), so the tracking bounds apply
-# from scan DEMO_SETTLED_AFTER on. Measured there: max 0.61 m, mean <= 0.27 m (seed 0:
-# see the golden); over all poses the mean is 0.28 ... 0.41 m. Bounds = measured x ~1.5:
+# from scan DEMO_SETTLED_AFTER on. Measured there (core with scan timing, 2026-12-15): max
+# 0.59 m, mean <= 0.24 m (seed 0: see the golden); over all poses the mean is 0.27 ... 0.60
+# m, set by the transient (seed 0: 0.43 m; the bound applies to seed 0). Bounds = x ~1.5:
 # they catch a regression (a lost robot, a biased filter) and leave room for retuning.
 DEMO_SETTLED_AFTER = 30  # poses (about 30 s of driving)
 DEMO_SETTLED_MAX_ERROR_M = 1.0

@@ -197,3 +197,19 @@ def test_walk_with_cache_repeats_counts_every_repeat() -> None:
     assert len(records) == loc.filter.stats.updates == len(w.scans) - repeats
     kept = localizer(radio_map, skip_stale=False)
     assert len(list(kept.run(w.events))) == len(w.scans)
+
+
+def test_back_to_back_runs_keep_readings_taken_just_after_the_start() -> None:
+    """A run started 10 ms after the previous one returned: what it read 20 ms after its
+    start is new, although within STALE_SLACK_S of the previous end; what it lists from
+    before its start is stale."""
+    text = capture("var_iw4x_states.txt")  # 4 BSS, ages 100-400 ms
+    bss = parse_scan(text)
+    loc = localizer(map_for(text))
+    loc.handle(IwText(10.0, 0, text, "", "wlan0", 8.0))
+    later = [
+        replace(b, signal_dbm=(b.signal_dbm or -70.0) - 1.0, last_seen_ms=age)
+        for b, age in zip(bss, [1970, 1000, 1995, 2500], strict=True)
+    ]  # read at 10.03, 11.0, 10.005 (before the start) and 9.5 (before the last scan)
+    (rec,) = loc.handle(IwText(12.0, 0, format_scan(later), "", "wlan0", 10.01))
+    assert loc.stats["core"]["stale_bss"] == 2 and rec.scan_aps == 2
