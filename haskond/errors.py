@@ -23,3 +23,7 @@ class DskLinkError(HaskondError, OSError):
 
 class ScanError(HaskondError):
     """A WiFi scan failed. Subclasses in :mod:`haskond.wifi` say why."""
+
+
+class MapStoreError(HaskondError, OSError):
+    """The radio-map store (KONSENS' MongoDB) is unreachable or a query on it failed."""

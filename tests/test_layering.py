@@ -30,6 +30,9 @@ PURE_MODULES = [
     "haskond/sessionlog.py",
     "haskond/dsksim.py",
     "sensdug/protocol.py",
+    "haskond/mapbuild.py",
+    "haskond/mapreport.py",
+    "sensdug/apfit.py",
 ]
 IO_MODULES = {
     "serial", "socket", "subprocess", "paho", "pymongo", "systemd", "threading", "time",

@@ -1,0 +1,121 @@
+"""Radio maps from KONSENS' MongoDB: runs :mod:`haskond.mapbuild`'s pipeline.
+
+[IO] thin shell; haskond's only pymongo import. The aggregation runs in MongoDB (or the
+nx-27017 test server); this module only connects, counts the skipped messages and hands the
+rows to :func:`haskond.mapbuild.rows_to_map`. Rules and errors: ``docs/radio-map.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import re
+from typing import Any
+
+import pymongo
+import pymongo.errors
+
+from haskond.errors import MapStoreError
+from haskond.mapbuild import (
+    DEFAULT_COLLECTION,
+    MapBuild,
+    MapQuery,
+    build_pipeline,
+    positioned_filter,
+    rows_to_map,
+)
+from haskond.radiomap import RadioMap
+
+log = logging.getLogger(__name__)
+
+DEFAULT_DB = "rfkon"
+DEFAULT_TIMEOUT_S = 5.0  # server selection: long enough for a slow start, short for a typo
+
+
+def redact_uri(uri: str) -> str:
+    """``uri`` with any password replaced by ``***`` (for messages and logs)."""
+    return re.sub(r"(//[^/:@]*):[^/@]*@", r"\1:***@", uri)
+
+
+def build_radio_map(
+    uri: str,
+    db: str = DEFAULT_DB,
+    *,
+    floor: int | None = None,
+    map_id: str | None = None,
+    since: float | None = None,
+    min_samples: int = 1,
+    collection: str = DEFAULT_COLLECTION,
+    timeout_s: float = DEFAULT_TIMEOUT_S,
+    **map_kwargs: Any,
+) -> MapBuild:
+    """Aggregate the stored positioned messages into a radio map, with build statistics.
+
+    Filters and the min-samples rule: :class:`haskond.mapbuild.MapQuery`; ``map_kwargs`` go
+    to :class:`RadioMap` (``bounds``, ``margin_m``). ``timeout_s`` bounds server selection
+    and connecting unless the URI sets ``serverSelectionTimeoutMS`` / ``connectTimeoutMS``.
+
+    Raises:
+        MapStoreError: MongoDB unreachable, or the query failed (the message names the
+            server without its password).
+        RadioMapError: no positioned message matches, several floors/maps without a
+            filter, no landmark with ``min_samples`` scans.
+    """
+    query = MapQuery(floor=floor, map_id=map_id, since=since, min_samples=min_samples)
+    where = f"{redact_uri(uri)} {db}.{collection}"
+    options = {
+        name: int(timeout_s * 1000)
+        for name in ("serverSelectionTimeoutMS", "connectTimeoutMS")
+        if name.lower() not in uri.lower()  # a timeout in the URI wins
+    }
+    try:
+        client: pymongo.MongoClient[dict[str, Any]] = pymongo.MongoClient(uri, **options)
+    except (pymongo.errors.ConfigurationError, pymongo.errors.InvalidURI, ValueError) as err:
+        raise MapStoreError(f"bad MongoDB URI {redact_uri(uri)}: {err}") from err
+    try:
+        coll = client[db][collection]
+        rows = list(coll.aggregate(build_pipeline(query), allowDiskUse=True))
+        loose = coll.count_documents(positioned_filter(query, well_formed=False))
+        strict = coll.count_documents(positioned_filter(query))
+        without_pos = coll.count_documents({"pos": {"$exists": False}})
+    except pymongo.errors.ServerSelectionTimeoutError as err:
+        # pymongo appends its whole topology description: keep the first part
+        reason = str(err).split(", Topology Description")[0]
+        raise MapStoreError(f"cannot reach MongoDB at {where}: {reason}") from err
+    except pymongo.errors.PyMongoError as err:
+        raise MapStoreError(f"MongoDB query failed on {where}: {err}") from err
+    finally:
+        client.close()
+    built = rows_to_map(rows, query, **map_kwargs)
+    stats = dataclasses.replace(
+        built.stats, messages_malformed_pos=loose - strict, messages_without_pos=without_pos
+    )
+    if stats.messages_malformed_pos:
+        log.warning(
+            "%s: %d messages with a malformed pos skipped", where, stats.messages_malformed_pos
+        )
+    if stats.readings_malformed:
+        log.warning("%s: %d malformed readings skipped", where, stats.readings_malformed)
+    return MapBuild(built.radio_map, stats)
+
+
+def load_radio_map(
+    uri: str,
+    db: str = DEFAULT_DB,
+    *,
+    floor: int | None = None,
+    map_id: str | None = None,
+    since: float | None = None,
+    min_samples: int = 1,
+    collection: str = DEFAULT_COLLECTION,
+) -> RadioMap:
+    """The radio map of :func:`build_radio_map` (same arguments and errors) without stats."""
+    return build_radio_map(
+        uri,
+        db,
+        floor=floor,
+        map_id=map_id,
+        since=since,
+        min_samples=min_samples,
+        collection=collection,
+    ).radio_map
