@@ -69,7 +69,7 @@ def render_png(radio_map: RadioMap, report: MapReport, path: str | Path, *, ap: 
         fig.colorbar(pts, ax=left, label="APs heard")
         left.set_title(
             f"{report.n_landmarks} landmarks, {report.n_aps} APs; "
-            f"{len(g.empty)} of {g.nx * g.ny} cells without data (shaded)"
+            f"{len(g.empty)}/{g.nx * g.ny} cells empty (shaded)"
         )
         col = radio_map.ap_index()[ap]
         rss = radio_map.rss[:, col]
