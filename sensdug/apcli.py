@@ -1,0 +1,183 @@
+"""``konsens aps estimate``: access-point positions from KONSENS' stored readings.
+
+[IO] command line (prints). The engineer wires :func:`add_aps_parser` / :func:`run_aps` into
+the ``konsens`` console script; until then ``python -m sensdug.apcli aps estimate ...``
+(:func:`main`). Output format and the fit: ``docs/ap-positions.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from sensdug.apfit import ApFit, FitOptions, fit_ap
+from sensdug.apstore import (
+    DEFAULT_COLLECTION,
+    DEFAULT_DB,
+    DEFAULT_URI,
+    ApObservations,
+    ApStoreError,
+    load_observations,
+)
+
+FORMAT = "rfkon-aps"
+VERSION = 1
+
+
+def _unix_s(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not Unix seconds: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"not a finite time: {text!r}")
+    return value
+
+
+def _height(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value >= 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be >= 0 m: {text}")
+    return value
+
+
+def add_aps_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Register ``aps estimate`` on a ``konsens`` sub-parser set."""
+    aps = subparsers.add_parser(
+        "aps",
+        help="access-point positions from the stored readings",
+        description="Estimate where the access points are (docs/ap-positions.md).",
+    )
+    asub = aps.add_subparsers(dest="aps_command", required=True, metavar="APSCOMMAND")
+    e = asub.add_parser(
+        "estimate",
+        help="fit a log-distance path-loss model per AP (robust least squares)",
+        description="Per AP and (map, floor): position, RSS at 1 m and path-loss exponent "
+        "with their covariance, from the mean RSS at each stored position that heard it.",
+    )
+    e.add_argument("--mongo", default=DEFAULT_URI, metavar="URI", help="default %(default)s")
+    e.add_argument("--db", default=DEFAULT_DB, metavar="NAME", help="default %(default)s")
+    e.add_argument(
+        "--collection", default=DEFAULT_COLLECTION, metavar="NAME", help="default %(default)s"
+    )
+    e.add_argument("--since", type=_unix_s, metavar="T", help="only readings with t >= T (Unix s)")
+    e.add_argument("--floor", type=int, metavar="F", help="only this floor")
+    e.add_argument("--map", dest="map_id", metavar="ID", help="only this map id")
+    e.add_argument(
+        "--height",
+        type=_height,
+        default=FitOptions().height_m,
+        metavar="M",
+        help="AP height above the receivers, m (default %(default)s)",
+    )
+    e.add_argument("--out", required=True, metavar="FILE", help="aps.json to write, '-' = stdout")
+    e.set_defaults(func=run_aps)
+
+
+def _number(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def ap_entry(obs: ApObservations, fit: ApFit) -> dict[str, Any]:
+    """One AP's JSON object in aps.json."""
+    entry: dict[str, Any] = {
+        "bssid": obs.bssid,
+        "map": obs.map_id,
+        "floor": int(obs.floor) if float(obs.floor).is_integer() else obs.floor,
+        "status": fit.status,
+        "positions": fit.n_positions,
+        "readings": int(obs.readings.sum()),
+    }
+    if not fit.ok:
+        entry["reason"] = fit.reason
+        return entry
+    entry.update(
+        x_m=fit.x_m,
+        y_m=fit.y_m,
+        p0_dbm=fit.p0_dbm,
+        exponent=fit.exponent,
+        sigma_x_m=_number(fit.sigma_x_m),
+        sigma_y_m=_number(fit.sigma_y_m),
+        sigma_pos_m=_number(fit.sigma_pos_m),
+        cov=[[_number(v) for v in row] for row in fit.cov or ()],
+        scale_db=fit.scale_db,
+        rms_db=fit.rms_db,
+        outliers=fit.outliers,
+        flags=list(fit.flags),
+    )
+    return entry
+
+
+def estimate(observations: list[ApObservations], options: FitOptions) -> dict[str, Any]:
+    """The aps.json document for ``observations``."""
+    entries = [ap_entry(o, fit_ap(o.xy, o.rss_dbm, options)) for o in observations]
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "model": {
+            "rss_dbm": "p0_dbm - 10 * exponent * log10(sqrt(dx^2 + dy^2 + height_m^2) / 1 m)",
+            "height_m": options.height_m,
+            "params": ["x_m", "y_m", "p0_dbm", "exponent"],
+        },
+        "aps": entries,
+    }
+
+
+def run_aps(args: argparse.Namespace) -> int:
+    """Run ``aps estimate`` with parsed arguments; returns the exit status."""
+    try:
+        obs = load_observations(
+            args.mongo,
+            args.db,
+            since=args.since,
+            floor=args.floor,
+            map_id=args.map_id,
+            collection=args.collection,
+        )
+    except ApStoreError as err:
+        print(f"konsens aps estimate: error: {err}", file=sys.stderr)
+        return 1
+    if not obs:
+        print("konsens aps estimate: error: no positioned readings match", file=sys.stderr)
+        return 1
+    doc = estimate(obs, FitOptions(height_m=args.height))
+    text = json.dumps(doc, indent=1) + "\n"
+    try:
+        if args.out == "-":
+            sys.stdout.write(text)
+        else:
+            Path(args.out).write_text(text, encoding="utf-8")
+    except OSError as err:
+        print(f"konsens aps estimate: error: {err}", file=sys.stderr)
+        return 1
+    ok = sum(1 for e in doc["aps"] if e["status"] == "ok")
+    print(
+        f"konsens aps estimate: {ok} of {len(doc['aps'])} APs located"
+        f" ({len(doc['aps']) - ok} unidentifiable) to {args.out}",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sensdug.apcli aps estimate ...`` until ``konsens`` wires it in."""
+    p = argparse.ArgumentParser(prog="konsens", description="KONSENS AP position estimate")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    add_aps_parser(sub)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), stream=sys.stderr)
+    result: int = args.func(args)
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main())
