@@ -12,8 +12,9 @@ it also keeps the model smooth under the AP). Fit: Levenberg-Marquardt on the fo
 parameters inside iteratively reweighted least squares with Huber weights (scale = 1.4826 x
 the median absolute residual), from several starts (the strongest readings' positions and
 their power-weighted centroid); the start whose solution has the smallest median absolute
-residual wins. Uncertainty: ``s^2 (J^T W J)^-1`` at the solution, ``s^2`` the weighted
-residual variance ``sum(w r^2) / (sum(w) - 4)``.
+residual wins. Uncertainty: Huber's M-estimator covariance ``c (J^T J)^-1`` at the solution,
+``c`` the robust residual variance (:func:`_huber_variance`; the plain residual variance
+``sum(r^2) / (m - 4)`` when no reading is down-weighted).
 """
 
 from __future__ import annotations
@@ -178,6 +179,21 @@ def _solve(
     return p, w, scale, converged
 
 
+def _huber_variance(r: FloatArray, scale: float, k: float) -> float:
+    """The variance factor of Huber's M-estimator covariance ``factor (J^T J)^-1``:
+    ``K^2 scale^2 mean(psi^2) m / (m - 4) / mean(psi')^2`` with ``psi`` the clipped
+    standardised residual and ``K = 1 + (4 / m) var(psi') / mean(psi')^2`` (Huber 1981,
+    7.6); without outliers it is the residual variance ``sum(r^2) / (m - 4)``."""
+    m = len(r)
+    u = r / scale
+    psi = np.clip(u, -k, k)
+    dpsi = (np.abs(u) <= k).astype(np.float64)
+    mean_d = max(float(dpsi.mean()), 1.0 / m)
+    corr = 1.0 + N_PARAMS / m * float(dpsi.var()) / mean_d**2
+    dof = max(m - N_PARAMS, 1)
+    return corr**2 * scale**2 * float(np.sum(psi * psi)) / dof / mean_d**2
+
+
 def _starts(xy: FloatArray, rss: FloatArray, n_starts: int) -> list[FloatArray]:
     order = np.argsort(-rss, kind="stable")
     starts: list[FloatArray] = []
@@ -234,12 +250,10 @@ def fit_ap(xy: ArrayLike, rss_dbm: ArrayLike, options: FitOptions | None = None)
     _, p, w, scale, converged = best
     f, jac = _jacobian(p, pts, o.height_m)
     r = rss - f
-    hess = jac.T @ (jac * w[:, None])
+    hess = jac.T @ jac
     if not np.all(np.isfinite(hess)) or np.linalg.cond(hess) > 1e12:
         return _unidentifiable("singular normal matrix at the solution", distinct)
-    dof = max(float(w.sum()) - N_PARAMS, 1.0)
-    s2 = float(np.sum(w * r * r)) / dof
-    cov = np.linalg.inv(hess) * s2
+    cov = np.linalg.inv(hess) * _huber_variance(r, scale, o.huber_k)
     cov = (cov + cov.T) / 2.0
     pos_cov = cov[:2, :2]
     flags = []
