@@ -247,7 +247,7 @@ def _replay_summary(
     return "\n".join(lines)
 
 
-# -- haskond map build | report (docs/radio-map.md, "Building a map from MongoDB") ---------
+# -- haskond map build | report (docs/map-building.md) ------------------------------------
 
 
 def _unix_time(text: str) -> float:
@@ -280,7 +280,7 @@ def _add_map_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "map",
         help="build radio maps from KONSENS' MongoDB and report on their quality",
         description="Radio maps: build one from the positioned scans KONSENS stored, or "
-        "report on a map file (docs/radio-map.md).",
+        "report on a map file (docs/map-building.md).",
     )
     msub = m.add_subparsers(dest="map_command", required=True, metavar="MAPCOMMAND")
     b = msub.add_parser(

@@ -2,7 +2,7 @@
 
 [P] pure: builds the MongoDB aggregation pipeline (plain dicts) and turns its output rows into
 a :class:`~haskond.radiomap.RadioMap`; :mod:`haskond.mapstore` runs the pipeline. Document
-schema and the rules: ``docs/radio-map.md`` (*Building a map from MongoDB*).
+schema and the rules: ``docs/map-building.md``.
 
 One stored document is one scan at one place. Documents that carry a well-formed ``pos``
 (numeric ``x``, ``y``, ``floor``, a string ``map``) are grouped into landmarks, one per

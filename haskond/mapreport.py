@@ -2,7 +2,7 @@
 
 [P] pure: :func:`report_map` turns a :class:`~haskond.radiomap.RadioMap` into a
 :class:`MapReport` (numbers, ``to_dict()`` for JSON, ``text()`` for people). Drawing it is
-:mod:`haskond.mapplot`. What each figure means: ``docs/radio-map.md`` (*Quality report*).
+:mod:`haskond.mapplot`. What each figure means: ``docs/map-building.md``.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 [IO] thin shell; haskond's only pymongo import. The aggregation runs in MongoDB (or the
 nx-27017 test server); this module only connects, counts the skipped messages and hands the
-rows to :func:`haskond.mapbuild.rows_to_map`. Rules and errors: ``docs/radio-map.md``.
+rows to :func:`haskond.mapbuild.rows_to_map`. Rules and errors: ``docs/map-building.md``.
 """
 
 from __future__ import annotations

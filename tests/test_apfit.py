@@ -178,3 +178,15 @@ def test_cli_estimate_unreachable_is_exit_1(tmp_path: Path) -> None:
     assert "konsens aps estimate: error: cannot reach MongoDB" in proc.stderr
     with pytest.raises(ApStoreError):
         load_observations(f"mongodb://127.0.0.1:{free_port()}", timeout_s=0.3)
+
+
+def test_bench_runs_small_and_meets_the_target() -> None:
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.run(
+        [sys.executable, str(root / "bench" / "ap_positions.py"), "--json", "--seeds", "1",
+         "--floors", "1", "--aps-per-floor", "6"],
+        capture_output=True, text=True, timeout=120, check=True,
+    )  # fmt: skip
+    result = json.loads(proc.stdout)
+    assert result["aps"] == 6 and result["unidentifiable"] == 0
+    assert result["median_error_m"] <= 1.5 and result["p90_error_m"] >= result["median_error_m"]
