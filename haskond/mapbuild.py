@@ -142,8 +142,20 @@ def build_pipeline(query: MapQuery) -> list[dict[str, Any]]:
             {"$eq": [{"$type": "$readings.mac"}, "string"]},
         ]
     }
+    carry = {k: f"${k}" for k in ("lm", "x", "y", "floor", "map")}
     return [
         {"$match": positioned_filter(query)},
+        # the landmark key once per scan, not once per reading
+        {
+            "$project": {
+                "lm": landmark,
+                "x": "$pos.x",
+                "y": "$pos.y",
+                "floor": "$pos.floor",
+                "map": "$pos.map",
+                "readings": "$readings",
+            }
+        },
         {
             "$unwind": {
                 "path": "$readings",
@@ -153,11 +165,7 @@ def build_pipeline(query: MapQuery) -> list[dict[str, Any]]:
         },
         {
             "$project": {
-                "lm": landmark,
-                "x": "$pos.x",
-                "y": "$pos.y",
-                "floor": "$pos.floor",
-                "map": "$pos.map",
+                **carry,
                 "mac": {
                     "$cond": [valid, {"$trim": {"input": {"$toLower": "$readings.mac"}}}, NO_AP]
                 },

@@ -226,7 +226,9 @@ def test_the_group_gap_is_real_on_nx(mongo_server: MongoServer, coll: Any) -> No
     coll.insert_many([doc("a", {"02:00:00:00:00:01": -50.0}, pos=(1, 1)),
                       doc("b", {"02:00:00:00:00:01": -52.0}, pos=(2, 1))])  # fmt: skip
     rows = list(coll.aggregate([{"$group": {"_id": {"x": "$pos.x"}, "n": {"$sum": 1}}}]))
-    assert rows == [{"_id": {"x": "$pos.x"}, "n": 2}]  # not two groups x=1, x=2
+    if len(rows) == 2:
+        pytest.skip("this nx-27017 evaluates a document _id: the gap is closed upstream")
+    assert rows == [{"_id": {"x": "$pos.x"}, "n": 2}]  # one group holding both documents
 
 
 def test_unreachable_server_is_a_clear_error() -> None:
