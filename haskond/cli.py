@@ -273,9 +273,6 @@ def _unix_time(text: str) -> float:
 
 
 def _add_map_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from haskond.mapbuild import DEFAULT_COLLECTION
-    from haskond.mapstore import DEFAULT_DB
-
     m = sub.add_parser(
         "map",
         help="build radio maps from KONSENS' MongoDB and report on their quality",
@@ -291,10 +288,9 @@ def _add_map_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "computed in MongoDB's aggregation pipeline.",
     )
     b.add_argument("--mongo", required=True, metavar="URI", help="MongoDB URI")
-    b.add_argument("--db", default=DEFAULT_DB, metavar="NAME", help=f"default {DEFAULT_DB}")
-    b.add_argument(
-        "--collection", default=DEFAULT_COLLECTION, metavar="NAME", help="default %(default)s"
-    )
+    # defaults resolved when the command runs: no numpy/pymongo import for other commands
+    b.add_argument("--db", metavar="NAME", help="database (default rfkon)")
+    b.add_argument("--collection", metavar="NAME", help="collection (default RFKON_MB_WiFi)")
     b.add_argument(
         "--since",
         type=_unix_time,
@@ -328,17 +324,18 @@ def _add_map_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 def _cmd_map_build(args: argparse.Namespace) -> int:
     from haskond.errors import MapStoreError, RadioMapError
+    from haskond.mapbuild import DEFAULT_COLLECTION, DEFAULT_DB
     from haskond.mapstore import build_radio_map
 
     try:
         built = build_radio_map(
             args.mongo,
-            args.db,
+            args.db or DEFAULT_DB,
             floor=args.floor,
             map_id=args.map_id,
             since=args.since,
             min_samples=args.min_samples,
-            collection=args.collection,
+            collection=args.collection or DEFAULT_COLLECTION,
         )
         built.radio_map.save(args.out)
     except (MapStoreError, RadioMapError, OSError) as err:

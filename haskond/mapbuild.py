@@ -38,6 +38,7 @@ import numpy as np
 from haskond.errors import RadioMapError
 from haskond.radiomap import RSS_MAX_DBM, RSS_MIN_DBM, RadioMap, normalize_bssid
 
+DEFAULT_DB = "rfkon"
 DEFAULT_COLLECTION = "RFKON_MB_WiFi"
 NO_AP = ""  # the BSSID of the rows that only count scans (empty scan or malformed reading)
 

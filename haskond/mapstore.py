@@ -18,6 +18,7 @@ import pymongo.errors
 from haskond.errors import MapStoreError
 from haskond.mapbuild import (
     DEFAULT_COLLECTION,
+    DEFAULT_DB,
     MapBuild,
     MapQuery,
     build_pipeline,
@@ -28,7 +29,6 @@ from haskond.radiomap import RadioMap
 
 log = logging.getLogger(__name__)
 
-DEFAULT_DB = "rfkon"
 DEFAULT_TIMEOUT_S = 5.0  # server selection: long enough for a slow start, short for a typo
 
 
