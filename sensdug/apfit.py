@@ -46,6 +46,13 @@ class FitOptions:
     plausible_exponent: tuple[float, float] = (1.0, 6.0)
     area_margin: float = 0.5  # "outside_survey_area" beyond the box grown by this fraction
 
+    def __post_init__(self) -> None:
+        if not (self.height_m > 0 and math.isfinite(self.height_m)):
+            # starts sit exactly on survey positions: r = 0 there without a height
+            raise ValueError(f"height_m must be a finite number > 0, got {self.height_m}")
+        if self.min_positions < N_PARAMS + 1:
+            raise ValueError(f"min_positions must be >= {N_PARAMS + 1}, got {self.min_positions}")
+
 
 @dataclass(frozen=True, slots=True)
 class ApFit:
@@ -247,7 +254,7 @@ def fit_ap(xy: ArrayLike, rss_dbm: ArrayLike, options: FitOptions | None = None)
         if best is None or med < best[0] - 1e-12:
             best = (med, p, w, scale, conv)
     assert best is not None
-    _, p, w, scale, converged = best
+    _, p, _w, scale, converged = best
     f, jac = _jacobian(p, pts, o.height_m)
     r = rss - f
     hess = jac.T @ jac

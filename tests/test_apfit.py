@@ -106,6 +106,8 @@ def test_unidentifiable_aps_are_reported() -> None:
     assert not fit_ap(repeated, predict_rss([3.0, 2.0, -40.0, 2.0], repeated)).ok
     with pytest.raises(ValueError, match="finite"):
         fit_ap(few, [math.nan, -50.0, -60.0, -70.0])
+    with pytest.raises(ValueError, match="height_m"):
+        FitOptions(height_m=0.0)
 
 
 def test_far_ap_is_flagged() -> None:
