@@ -1,0 +1,125 @@
+"""The demo replay over filter seeds 0-15: accuracy bounds and what ``converged`` promises.
+
+``tests/test_replay.py`` pins seed 0 against its golden; these tests hold for every seed, so
+a regenerated golden cannot hide a filter that is right on seed 0 only. The figures come
+from ``scripts/demo-seeds --seeds 0-15`` (``bench/demo_seeds.py``; docs/demo-seeds.md has
+the table). Each seed replays in about 0.25 s.
+
+What ``converged`` promises (docs/filter.md, FilterOptions): at least 90 % of the weight in
+the cluster, the cluster's 1-sigma radius under ``converged_radius_m`` (0.5 m) and, once the
+robot has moved, a concentrated heading. A 1-sigma radius r allows errors above r now and
+then, but not far above it: for a 2-D Gaussian of RMS radius r, P(error > 3 r) = e^-9, about
+1e-4 a record, 0.2 expected over the ~1,600 flagged records of 16 seeds. A flagged record
+more than 3 r off is a confidently wrong filter, not a spread-out one.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from bench.demo_seeds import DEMO_MAP, SETTLED_AFTER, DemoReplay, SeedFigures, figures, replay_demo
+from haskond.core import PoseRecord
+from haskond.radiomap import RadioMap
+
+SEEDS = range(16)
+
+# Bounds, from the figures measured over seeds 0-15 (docs/demo-seeds.md) with headroom for
+# retuning; each fails on a lost or biased filter (errors of metres).
+ALL_MEAN_BOUND_M = 0.75  # all poses; measured 0.295-0.408, seed 10 0.615 (a wrong mode to 16 s)
+SETTLED_MAX_BOUND_M = 1.0  # from pose 30 on; measured <= 0.61 m on every seed
+SETTLED_MEAN_BOUND_M = 0.40  # from pose 30 on; measured 0.25-0.27 m
+FIRST_CONVERGED_BY_S = 20.0  # measured 2.5-15.3 s after the start
+FLAGGED_MIN_FRACTION = 0.7  # of all records; measured 95-105 of 117 (0.81-0.90)
+GROSS_FACTOR = 3.0  # flagged error over 3 x converged_radius_m: confidently wrong (docstring)
+FLAGGED_P95_FACTOR = 1.25  # pooled p95 of flagged errors / radius; measured 0.49 / 0.5 = 0.98
+
+# Seed 10 drives off on a wrong mode (heading off by ~1.8 rad) until 16 s; at t = 15.3 s one
+# scan gives that mode 98.5 % of the weight while 157 of the 1000 particles (16 %) sit at the
+# truth with the right heading, and `converged` is flagged 6.24 m off. The flag reads one
+# scan's weights, not the particle set that carries the belief (docs/demo-seeds.md).
+KNOWN_CONFIDENTLY_WRONG = {
+    10: "converged at t = 15.3 s while 6.24 m off: the flag trusts one scan's weights while "
+    "16 % of the particles hold the true mode (docs/demo-seeds.md); remove when fixed"
+}
+
+
+@functools.cache
+def _paper_map() -> RadioMap:
+    return RadioMap.load(DEMO_MAP)
+
+
+@functools.cache
+def _replay(seed: int) -> tuple[DemoReplay, SeedFigures]:
+    run = replay_demo(seed, 1000, _paper_map())
+    return run, figures(seed, run)
+
+
+def replay(seed: int) -> tuple[list[PoseRecord], SeedFigures]:
+    run, fig = _replay(seed)
+    return run.records, fig
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_demo_accuracy_over_seeds(seed: int) -> None:
+    records, fig = replay(seed)
+    assert fig.n_records == len(records) > 100
+    assert all(r.truth is not None for r in records)
+    assert fig.mean_m < ALL_MEAN_BOUND_M, fig
+    assert fig.settled_max_m < SETTLED_MAX_BOUND_M, fig
+    assert fig.settled_mean_m < SETTLED_MEAN_BOUND_M, fig
+    assert fig.t_first_converged_s is not None
+    assert fig.t_first_converged_s <= FIRST_CONVERGED_BY_S, fig
+    # once global localisation is over the flag is on for most records
+    assert fig.n_flagged >= FLAGGED_MIN_FRACTION * fig.n_records, fig
+    assert len(records) - SETTLED_AFTER > 80  # the settled part is most of the drive
+
+
+@pytest.mark.parametrize(
+    "seed",
+    [
+        pytest.param(s, marks=pytest.mark.xfail(strict=True, reason=KNOWN_CONFIDENTLY_WRONG[s]))
+        if s in KNOWN_CONFIDENTLY_WRONG
+        else s
+        for s in SEEDS
+    ],
+)
+def test_converged_is_never_flagged_far_beyond_its_radius(seed: int) -> None:
+    records, fig = replay(seed)
+    limit_m = GROSS_FACTOR * fig.radius_m
+    gross = [
+        (round(r.t_s - _replay(seed)[0].t0_s, 2), round(float(r.error_m() or 0.0), 2))
+        for r in records
+        if r.pose.converged and (r.error_m() or 0.0) > limit_m
+    ]
+    assert not gross, f"seed {seed}: converged while over {limit_m} m off at (t, error) {gross}"
+
+
+def test_flagged_errors_p95_within_the_radius_over_seeds() -> None:
+    flagged: list[float] = []
+    radius_m = 0.0
+    for seed in SEEDS:
+        records, fig = replay(seed)
+        radius_m = fig.radius_m
+        flagged += [float(r.error_m() or 0.0) for r in records if r.pose.converged]
+    assert len(flagged) > 1000
+    p95 = float(np.percentile(flagged, 95))
+    assert p95 < FLAGGED_P95_FACTOR * radius_m, (p95, radius_m)
+
+
+def test_seed_figures_describe_the_records() -> None:
+    """The summary the script prints is the records' own: recompute one seed by hand."""
+    records, fig = replay(3)
+    err = [float(r.error_m() or 0.0) for r in records]
+    assert fig.mean_m == pytest.approx(float(np.mean(err)))
+    assert fig.max_m == max(err)
+    assert fig.settled_max_m == max(err[SETTLED_AFTER:])
+    flagged = [e for r, e in zip(records, err, strict=True) if r.pose.converged]
+    assert fig.n_flagged == len(flagged) and fig.flagged_max_m == max(flagged)
+    assert fig.flagged_over_radius == sum(e > fig.radius_m for e in flagged)
+    run, _ = _replay(3)
+    first = next(r.t_s for r in records if r.pose.converged)
+    assert fig.t_first_converged_s == first - run.t0_s
+    assert 0.0 <= records[0].t_s - run.t0_s < 1.5  # the first scan comes within a second
