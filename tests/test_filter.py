@@ -594,9 +594,16 @@ def _kidnapped(recovery: str, map_seed: int, seed: int) -> tuple[int | None, Par
 
 @pytest.mark.parametrize(("map_seed", "seed"), [(0, 0), (0, 1), (1, 2), (2, 3)])
 def test_sensor_resetting_recovers_from_a_wrong_convergence(map_seed: int, seed: int) -> None:
-    # measured over 15 seeds on 3 maps: within 1 m after 2..6 updates
+    # 6 m off, every scan from the truth favours the true landmark over the belief by many
+    # nats (their fingerprints differ by 17-29 dB (norm over 5 APs) on maps 0-2, some 15-46
+    # nats at the 3 dB scan noise before tempering and robust tails), so the 3..10 nat recovery
+    # gap is crossed on the first or second scan and a quarter of the set lands at the
+    # truth; the estimate follows a scan or two later. Measured 2..4 updates on 24 runs
+    # (seeds 0-7 on maps 0-2); a recovery that waits for evidence to pile up (the gap
+    # thresholds x 3: 2..16 updates, 6 for (0, 0)) fails the bound of 5.
+    within_updates = 5
     first, pf = _kidnapped("sensor", map_seed, seed)
-    assert first is not None and first <= 30
+    assert first is not None and first <= within_updates, first
     assert pf.stats.injected > 0
     assert pf.estimate().error_m(*PAPER_ROBOT_XY_M) < 1.0  # and it stays there
 
