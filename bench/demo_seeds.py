@@ -49,6 +49,7 @@ class SeedFigures:
     median_m: float
     p95_m: float
     max_m: float
+    n_over_1m: int  # records more than 1 m off (global localisation, a wrong mode)
     settled_mean_m: float
     settled_max_m: float
     t_first_converged_s: float | None
@@ -94,6 +95,7 @@ def figures(seed: int, run: DemoReplay) -> SeedFigures:
         median_m=float(np.median(err)),
         p95_m=float(np.percentile(err, 95)),
         max_m=float(err.max()),
+        n_over_1m=int(np.sum(err > 1.0)),
         settled_mean_m=float(settled.mean()),
         settled_max_m=float(settled.max()),
         t_first_converged_s=first,
@@ -105,6 +107,11 @@ def figures(seed: int, run: DemoReplay) -> SeedFigures:
             FlaggedMiss(round(t, 2), round(float(e), 3)) for t, e in flagged if e > 3 * radius_m
         ],
     )
+
+
+def flagged_errors_m(run: DemoReplay) -> list[float]:
+    """Errors of the records reported ``converged``, metres."""
+    return [float(r.error_m() or 0.0) for r in run.records if r.pose.converged]
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -125,8 +132,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
     m = RadioMap.load(DEMO_MAP)
-    rows = [figures(s, replay_demo(s, args.particles, m)) for s in parse_seeds(args.seeds)]
+    runs = [replay_demo(s, args.particles, m) for s in parse_seeds(args.seeds)]
+    rows = [figures(s, run) for s, run in zip(parse_seeds(args.seeds), runs, strict=True)]
     means = [r.mean_m for r in rows]
+    flagged = [e for run in runs for e in flagged_errors_m(run)]
     overall = {
         "seeds": [r.seed for r in rows],
         "particles": args.particles,
@@ -134,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         "settled_max_m": max(r.settled_max_m for r in rows),
         "settled_mean_m_max": max(r.settled_mean_m for r in rows),
         "flagged_max_m": max((r.flagged_max_m or 0.0) for r in rows),
+        "flagged_p95_m_pooled": float(np.percentile(flagged, 95)) if flagged else None,
         "seeds_flagged_over_3_radius": [r.seed for r in rows if r.flagged_over_3_radius],
     }
     if args.json:
@@ -141,20 +151,23 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"demo replay, {args.particles} particles; errors in m, times in s from the start")
     print(
-        "seed  mean  median  p95   max   | settled mean  max  | 1st conv | flagged n  max   >r  >3r"
+        "seed  mean  median  p95   max  >1m | settled mean  max  | 1st conv | flagged n  max"
+        "   >r  >3r"
     )
     for r in rows:
         first = "-" if r.t_first_converged_s is None else f"{r.t_first_converged_s:.1f}"
         fmax = "-" if r.flagged_max_m is None else f"{r.flagged_max_m:.2f}"
         print(
-            f"{r.seed:4d}  {r.mean_m:.3f} {r.median_m:.3f}  {r.p95_m:.2f}  {r.max_m:5.2f} |"
+            f"{r.seed:4d}  {r.mean_m:.3f} {r.median_m:.3f}  {r.p95_m:.2f}  {r.max_m:5.2f}"
+            f" {r.n_over_1m:3d} |"
             f"   {r.settled_mean_m:.3f}    {r.settled_max_m:.2f} | {first:>8} |"
             f"  {r.n_flagged:4d}  {fmax:>5} {r.flagged_over_radius:4d} "
             f"{len(r.flagged_over_3_radius):4d}"
         )
     print(
         f"all-poses mean {min(means):.3f}-{max(means):.3f} m; settled max "
-        f"{overall['settled_max_m']:.2f} m; flagged max {overall['flagged_max_m']:.2f} m"
+        f"{overall['settled_max_m']:.2f} m; flagged max {overall['flagged_max_m']:.2f} m, "
+        f"p95 over all seeds {overall['flagged_p95_m_pooled'] or 0.0:.2f} m"
     )
     for r in rows:
         for miss in r.flagged_over_3_radius:

@@ -16,11 +16,22 @@ more than 3 r off is a confidently wrong filter, not a spread-out one.
 from __future__ import annotations
 
 import functools
+import json
 
 import numpy as np
 import pytest
 
-from bench.demo_seeds import DEMO_MAP, SETTLED_AFTER, DemoReplay, SeedFigures, figures, replay_demo
+from bench.demo_seeds import (
+    DEMO_MAP,
+    SETTLED_AFTER,
+    DemoReplay,
+    SeedFigures,
+    figures,
+    flagged_errors_m,
+    parse_seeds,
+    replay_demo,
+)
+from bench.demo_seeds import main as demo_main
 from haskond.core import PoseRecord
 from haskond.radiomap import RadioMap
 
@@ -101,9 +112,9 @@ def test_flagged_errors_p95_within_the_radius_over_seeds() -> None:
     flagged: list[float] = []
     radius_m = 0.0
     for seed in SEEDS:
-        records, fig = replay(seed)
+        run, fig = _replay(seed)
         radius_m = fig.radius_m
-        flagged += [float(r.error_m() or 0.0) for r in records if r.pose.converged]
+        flagged += flagged_errors_m(run)
     assert len(flagged) > 1000
     p95 = float(np.percentile(flagged, 95))
     assert p95 < FLAGGED_P95_FACTOR * radius_m, (p95, radius_m)
@@ -123,3 +134,15 @@ def test_seed_figures_describe_the_records() -> None:
     first = next(r.t_s for r in records if r.pose.converged)
     assert fig.t_first_converged_s == first - run.t0_s
     assert 0.0 <= records[0].t_s - run.t0_s < 1.5  # the first scan comes within a second
+
+
+def test_script_json_and_seed_ranges(capsys: pytest.CaptureFixture[str]) -> None:
+    assert parse_seeds("0-3,7, 9-10") == [0, 1, 2, 3, 7, 9, 10]
+    with pytest.raises(ValueError):
+        parse_seeds("a-b")
+    assert demo_main(["--seeds", "3", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    (row,) = doc["per_seed"]
+    _, fig = replay(3)
+    assert row["seed"] == 3 and row["mean_m"] == fig.mean_m and row["n_flagged"] == fig.n_flagged
+    assert doc["overall"]["mean_m_range"] == [fig.mean_m, fig.mean_m]

@@ -1,0 +1,315 @@
+"""Mutation check: do the tests catch small deliberate bugs? (``scripts/mutation-check``)
+
+Copies the tree (git's tracked and untracked-but-not-ignored files; never ``.venv``) to a
+temporary directory once, then for each mutation below: rewrites the matching files of the
+copy with a regular expression, runs pytest on the mutation's test files (``-x -q``) with
+the copy first on ``PYTHONPATH``, records ``caught`` (pytest exit 1: a test failed),
+``NOT caught`` (exit 0), ``pattern not found`` (the regex matched nothing: the code moved;
+update the mutation) or ``error`` (any other exit: collection or usage error, timeout), and
+restores the files. The working tree is never written. The golden replay test is left out
+unless ``--golden``: the point is whether behaviour tests catch the bug. A baseline run of
+the unmutated copy comes first; if it fails, nothing is reported as caught.
+
+    scripts/mutation-check [--only NAME ...] [--golden] [--exclude FILE ...] [--json]
+                           [--timeout S] [--list]
+
+Each mutation is (name, file glob, regex, replacement, description, test files).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+GOLDEN_TEST = "tests/test_replay.py::test_replay_matches_golden"
+BEHAVIOUR = "tests/test_filter_behaviour.py"
+FILTER_TESTS = ("tests/test_filter.py",)
+MEAS_TESTS = ("tests/test_measurement.py",)
+DEMO_TESTS = ("tests/test_demo_seeds.py", "tests/test_replay.py")
+
+
+@dataclass(frozen=True, slots=True)
+class Mutation:
+    """A small deliberate bug: ``regex`` -> ``replacement`` in every file matching ``glob``."""
+
+    name: str
+    glob: str
+    regex: str
+    replacement: str
+    description: str
+    tests: tuple[str, ...]
+
+
+MUTATIONS = (
+    Mutation(
+        "converged-heading-off",
+        "haskond/**/*.py",
+        r"return self\._travel_m < fo\.converged_heading_after_m or resultant >= "
+        r"fo\.converged_heading_r",
+        "return True",
+        "the heading rule of `converged` switched off",
+        (BEHAVIOUR, *FILTER_TESTS),
+    ),
+    Mutation(
+        "sigma-max-clip-removed",
+        "haskond/**/*.py",
+        r"np\.clip\(sigma, o\.sigma_min_dbm, o\.sigma_max_dbm\)",
+        "np.clip(sigma, o.sigma_min_dbm, None)",
+        "the sigma_max_dbm clip of the map's std removed",
+        (BEHAVIOUR, *MEAS_TESTS, *FILTER_TESTS),
+    ),
+    Mutation(
+        "paper-dy-sign",
+        "haskond/**/*.py",
+        r"(np\.multiply\(cs\[1\], float\(dy_m\), out=tmp\)\n\s*xy\[0\]) -= tmp"
+        r"(\n\s*np\.multiply\(cs\[0\], float\(dy_m\), out=tmp\)\n\s*xy\[1\]) \+= tmp",
+        r"\1 += tmp\2 -= tmp",
+        "the sign of the paper preset's lateral (dy) motion flipped",
+        (BEHAVIOUR, *FILTER_TESTS),
+    ),
+    Mutation(
+        "heading-atan2-swapped",
+        "haskond/**/*.py",
+        r"math\.atan2\(float\(mom\[4\]\), float\(mom\[3\]\)\)",
+        "math.atan2(float(mom[3]), float(mom[4]))",
+        "the heading estimate's atan2 arguments swapped (whole set and cluster)",
+        (BEHAVIOUR, *FILTER_TESTS),
+    ),
+    Mutation(
+        "cluster-heading-atan2-swapped",
+        "haskond/**/*.py",
+        r"cth = math\.atan2\(float\(mom\[4\]\), float\(mom\[3\]\)\)",
+        "cth = math.atan2(float(mom[3]), float(mom[4]))",
+        "the cluster (mean-shift) heading's atan2 arguments swapped, only there",
+        (BEHAVIOUR, *FILTER_TESTS),
+    ),
+    Mutation(
+        "cluster-radius-doubled",
+        "haskond/**/*.py",
+        r"F32\(\(1\.5 \* cell\) \*\* 2\)",
+        "F32((3.0 * cell) ** 2)",
+        "the cluster radius doubled (1.5 -> 3 cells)",
+        (BEHAVIOUR, *FILTER_TESTS),
+    ),
+    Mutation(
+        "matern12-length-doubled",
+        "haskond/**/*.py",
+        r"return np\.exp\(-d / length_m\)",
+        "return np.exp(-d / (2.0 * length_m))",
+        "the Matérn-1/2 kernel's length doubled",
+        (BEHAVIOUR, *MEAS_TESTS),
+    ),
+    Mutation(
+        "motion-noise-x10",
+        "haskond/**/*.py",
+        r"a1, a2, a3, a4 = fo\.alpha\n",
+        "a1, a2, a3, a4 = (100.0 * a for a in fo.alpha)  # sd x 10\n",
+        "the AMCL motion noise x 10 (variances x 100)",
+        (BEHAVIOUR, *FILTER_TESTS),
+    ),
+    Mutation(
+        "recovery-gap-x3",
+        "haskond/**/*.py",
+        r"frac = \(gap - fo\.recovery_gap_lo\) / \(fo\.recovery_gap_hi - fo\.recovery_gap_lo\)",
+        "frac = (gap - 3 * fo.recovery_gap_lo) / (3 * fo.recovery_gap_hi - 3 * fo.recovery_gap_lo)",
+        "the sensor-resetting gap thresholds x 3 (a slow recovery)",
+        FILTER_TESTS,
+    ),
+    Mutation(
+        "converged-weight-ignored",
+        "haskond/**/*.py",
+        r"weight >= fo\.converged_weight\n",
+        "True\n",
+        "`converged` no longer asks for the cluster's share of the weight",
+        (BEHAVIOUR, *FILTER_TESTS, *DEMO_TESTS),
+    ),
+)
+
+
+@dataclass(slots=True)
+class Outcome:
+    """One mutation's result."""
+
+    name: str
+    description: str
+    status: str  # caught | NOT caught | pattern not found | error | baseline failed
+    files: dict[str, int] = field(default_factory=dict)  # file -> replacements
+    caught_by: str = ""  # the first failing test
+    failed: list[str] = field(default_factory=list)  # all of them (with --all)
+    seconds: float = 0.0
+
+
+def tree_files(root: Path) -> list[str]:
+    """Tracked plus untracked, not ignored files (what the next commit could hold)."""
+    out = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard", "-z"],
+        cwd=root,
+        check=True,
+        capture_output=True,
+    ).stdout.decode()
+    return [p for p in out.split("\0") if p and not p.startswith(".venv/")]
+
+
+def copy_tree(root: Path, dest: Path) -> None:
+    for rel in tree_files(root):
+        src = root / rel
+        if src.is_file():
+            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / rel)
+
+
+def run_pytest(
+    python: str,
+    copy: Path,
+    tests: tuple[str, ...],
+    golden: bool,
+    timeout_s: float,
+    stop_first: bool = True,
+) -> tuple[int, str]:
+    """pytest's exit status and output, in the copy, the copy first on the import path."""
+    cmd = [python, "-m", "pytest", "-q", "-rf", "-p", "no:cacheprovider", *tests]
+    if stop_first:
+        cmd.insert(3, "-x")
+    if not golden:
+        cmd += ["--deselect", GOLDEN_TEST]
+    env = {**os.environ, "PYTHONPATH": str(copy), "PYTHONDONTWRITEBYTECODE": "1"}
+    try:
+        p = subprocess.run(
+            cmd, cwd=copy, env=env, capture_output=True, text=True, timeout=timeout_s
+        )
+    except subprocess.TimeoutExpired:
+        return -1, f"timeout after {timeout_s} s"
+    return p.returncode, p.stdout + p.stderr
+
+
+def failures(output: str) -> list[str]:
+    """The node ids pytest's ``-rf`` summary lists as failed."""
+    return [
+        line.removeprefix("FAILED ").split(" - ")[0]
+        for line in output.splitlines()
+        if line.startswith("FAILED ")
+    ]
+
+
+def apply(m: Mutation, copy: Path) -> dict[Path, tuple[str, int]]:
+    """Rewrite the copy's matching files; returns path -> (original text, replacements)."""
+    changed: dict[Path, tuple[str, int]] = {}
+    for path in sorted(copy.glob(m.glob)):
+        text = path.read_text(encoding="utf-8")
+        new, n = re.subn(m.regex, m.replacement, text)
+        if n:
+            path.write_text(new, encoding="utf-8")
+            changed[path] = (text, n)
+    return changed
+
+
+def check_imports_copy(python: str, copy: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(copy)}
+    where = subprocess.run(
+        [python, "-c", "import haskond, bench; print(haskond.__file__); print(bench.__file__)"],
+        cwd=copy,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    if not all(Path(w).resolve().is_relative_to(copy.resolve()) for w in where):
+        raise SystemExit(f"mutation-check: the copy's packages are not imported: {where}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="mutation-check", description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="+", metavar="NAME", help="run only these mutations")
+    ap.add_argument("--golden", action="store_true", help="also run the golden replay test")
+    ap.add_argument(
+        "--exclude", nargs="+", default=[], metavar="FILE", help="leave these test files out"
+    )
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--timeout", type=float, default=600.0, help="per pytest run, seconds")
+    ap.add_argument("--list", action="store_true", help="list the mutations and exit")
+    ap.add_argument("--all", action="store_true", help="run every test (no -x): list all that fail")
+    args = ap.parse_args(argv)
+    if args.list:
+        for m in MUTATIONS:
+            print(f"{m.name:32} {m.glob:14} {m.description}")
+        return 0
+    chosen = [
+        replace(m, tests=tuple(t for t in m.tests if t not in args.exclude))
+        for m in MUTATIONS
+        if not args.only or m.name in args.only
+    ]
+    unknown = sorted(set(args.only or ()) - {m.name for m in MUTATIONS})
+    if unknown:
+        ap.error(f"unknown mutation(s): {', '.join(unknown)}")
+    python = str(ROOT / ".venv" / "bin" / "python")
+    if not Path(python).exists():
+        python = sys.executable
+    outcomes: list[Outcome] = []
+    with tempfile.TemporaryDirectory(prefix="rfkon-mutation-") as tmp:
+        copy = Path(tmp) / "tree"
+        copy_tree(ROOT, copy)
+        check_imports_copy(python, copy)
+        all_tests = tuple(sorted({t for m in chosen for t in m.tests}))
+        t0 = time.monotonic()
+        rc, out = run_pytest(python, copy, all_tests, args.golden, args.timeout)
+        baseline_ok = rc == 0
+        baseline = Outcome("baseline", "no mutation", "passed" if baseline_ok else "FAILED")
+        baseline.failed, baseline.seconds = failures(out), time.monotonic() - t0
+        for m in chosen:
+            t0 = time.monotonic()
+            changed = apply(m, copy)
+            o = Outcome(m.name, m.description, "pattern not found")
+            o.files = {str(p.relative_to(copy)): n for p, (_, n) in changed.items()}
+            if changed and not m.tests:
+                o.status = "no tests left"
+            elif changed:
+                try:
+                    rc, out = run_pytest(
+                        python, copy, m.tests, args.golden, args.timeout, not args.all
+                    )
+                finally:
+                    for p, (text, _) in changed.items():
+                        p.write_text(text, encoding="utf-8")
+                if not baseline_ok:
+                    o.status = "baseline failed"
+                elif rc == 1:
+                    o.status, o.failed = "caught", failures(out)
+                    o.caught_by = o.failed[0] if o.failed else ""
+                elif rc == 0:
+                    o.status = "NOT caught"
+                else:
+                    o.status = f"error (pytest exit {rc})"
+                    o.caught_by = out.strip().splitlines()[-1] if out.strip() else ""
+            o.seconds = time.monotonic() - t0
+            outcomes.append(o)
+    if args.json:
+        doc = {"golden": args.golden, "excluded": args.exclude, "baseline": asdict(baseline)}
+        doc["mutations"] = [asdict(o) for o in outcomes]
+        print(json.dumps(doc, indent=1))
+    else:
+        print(f"baseline ({len(all_tests)} test files): {baseline.status} "
+              f"in {baseline.seconds:.0f} s {' '.join(baseline.failed)}")  # fmt: skip
+        print(f"{'mutation':32} {'result':18} {'s':>4}  first failing test")
+        for o in outcomes:
+            more = f" (+{len(o.failed) - 1} more)" if len(o.failed) > 1 else ""
+            print(f"{o.name:32} {o.status:18} {o.seconds:4.0f}  {o.caught_by}{more}")
+            if args.all:
+                for node in o.failed[1:]:
+                    print(f"{'':57}{node}")
+    if not baseline_ok:
+        return 1
+    return 0 if all(o.status == "caught" for o in outcomes) else 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())
