@@ -55,9 +55,12 @@ TIGHT = np.diag([1e-10, 1e-10, 1e-10])  # a known pose: sd 10 um, 10 urad
 # -- motion: the odometry increment is in the robot frame of the previous pose ----------------
 
 HEADINGS_RAD = [0.0, math.pi / 2, 2.5, -2.0]
-LATERAL_TOL_M = 0.02  # jitter +-0.05 m (paper) or the AMCL noise of 0.5 m (default, sd ~0.07 m
-# along the motion) averaged over 4000 particles: the mean moves by < 0.005 m; a flipped sign
-# moves it by 2 x 0.5 m x |sin| or |cos| of the heading.
+ALPHA = (0.02, 0.02, 0.01, 0.002)  # AMCL a1..a4, given explicitly
+# The paper's jitter (+-0.05 m) averages out over 4000 particles (measured 0.0002 m). The
+# AMCL model's heading noise of the motion's direction (sd 0.23 rad for a sideways move:
+# rot1 = pi/2) shortens the mean displacement by exp(-sd^2 / 2): 0.013 m on 0.5 m, as
+# measured. A flipped dy moves the mean by 2 x 0.5 m x |sin| or |cos| of the heading.
+LATERAL_TOL_M = 0.03
 
 
 @pytest.mark.parametrize("paper", [True, False], ids=["paper", "default"])
@@ -68,7 +71,9 @@ def test_predict_moves_in_the_robot_frame(
 ) -> None:
     # REP-103: x forward, y to the robot's left. A pure lateral increment (dx = 0) moves
     # the robot by dy along its left normal (-sin theta, cos theta), whatever the model.
-    pf = ParticleFilter(world_map(), 4000, seed=1, paper=paper)
+    pf = ParticleFilter(
+        world_map(), 4000, seed=1, paper=paper, **({} if paper else {"alpha": ALPHA})
+    )
     x0, y0 = 5.0, 5.0
     pf.reset_gaussian(x0, y0, theta_rad, TIGHT)
     dx, dy, dth = inc
@@ -82,7 +87,6 @@ def test_predict_moves_in_the_robot_frame(
     assert abs(float(wrap(mean_th - (theta_rad + dth)))) < 0.02
 
 
-ALPHA = (0.02, 0.02, 0.01, 0.002)  # AMCL a1..a4, given explicitly
 SPREAD_RTOL = 0.15  # sampling error of a std from 4000 draws is ~1.1 %; small-angle terms ~1 %
 
 
