@@ -227,6 +227,42 @@ def check_imports_copy(python: str, copy: Path) -> None:
         raise SystemExit(f"mutation-check: the copy's packages are not imported: {where}")
 
 
+def check(
+    m: Mutation,
+    python: str,
+    copy: Path,
+    golden: bool,
+    timeout_s: float,
+    stop_first: bool = True,
+    baseline_ok: bool = True,
+) -> Outcome:
+    """Apply one mutation to the copy, run its tests, restore the files: the outcome."""
+    t0 = time.monotonic()
+    changed = apply(m, copy)
+    o = Outcome(m.name, m.description, "pattern not found")
+    o.files = {str(p.relative_to(copy)): n for p, (_, n) in changed.items()}
+    if changed and not m.tests:
+        o.status = "no tests left"
+    elif changed:
+        try:
+            rc, out = run_pytest(python, copy, m.tests, golden, timeout_s, stop_first)
+        finally:
+            for p, (text, _) in changed.items():
+                p.write_text(text, encoding="utf-8")
+        if not baseline_ok:
+            o.status = "baseline failed"
+        elif rc == 1:
+            o.status, o.failed = "caught", failures(out)
+            o.caught_by = o.failed[0] if o.failed else ""
+        elif rc == 0:
+            o.status = "NOT caught"
+        else:
+            o.status = f"error (pytest exit {rc})"
+            o.caught_by = out.strip().splitlines()[-1] if out.strip() else ""
+    o.seconds = time.monotonic() - t0
+    return o
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="mutation-check", description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", metavar="NAME", help="run only these mutations")
@@ -266,32 +302,9 @@ def main(argv: list[str] | None = None) -> int:
         baseline = Outcome("baseline", "no mutation", "passed" if baseline_ok else "FAILED")
         baseline.failed, baseline.seconds = failures(out), time.monotonic() - t0
         for m in chosen:
-            t0 = time.monotonic()
-            changed = apply(m, copy)
-            o = Outcome(m.name, m.description, "pattern not found")
-            o.files = {str(p.relative_to(copy)): n for p, (_, n) in changed.items()}
-            if changed and not m.tests:
-                o.status = "no tests left"
-            elif changed:
-                try:
-                    rc, out = run_pytest(
-                        python, copy, m.tests, args.golden, args.timeout, not args.all
-                    )
-                finally:
-                    for p, (text, _) in changed.items():
-                        p.write_text(text, encoding="utf-8")
-                if not baseline_ok:
-                    o.status = "baseline failed"
-                elif rc == 1:
-                    o.status, o.failed = "caught", failures(out)
-                    o.caught_by = o.failed[0] if o.failed else ""
-                elif rc == 0:
-                    o.status = "NOT caught"
-                else:
-                    o.status = f"error (pytest exit {rc})"
-                    o.caught_by = out.strip().splitlines()[-1] if out.strip() else ""
-            o.seconds = time.monotonic() - t0
-            outcomes.append(o)
+            outcomes.append(
+                check(m, python, copy, args.golden, args.timeout, not args.all, baseline_ok)
+            )
     if args.json:
         doc = {"golden": args.golden, "excluded": args.exclude, "baseline": asdict(baseline)}
         doc["mutations"] = [asdict(o) for o in outcomes]
