@@ -7,13 +7,12 @@ the settled error (from pose ``SETTLED_AFTER`` on: mean, max), the time of the f
 ``converged`` record, and the errors of the records reported ``converged`` (max, and how many
 exceed the filter's ``converged_radius_m`` and three times it).
 
-    .venv/bin/python -m bench.demo_seeds [--seeds 0-15] [--particles 1000] [--json]
+    .venv/bin/python bench/demo_seeds.py [--seeds 0-15] [--particles 1000] [--json]
     scripts/demo-seeds --seeds 0-15 --json          (the same)
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from dataclasses import asdict, dataclass
@@ -21,6 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+if __package__ in (None, ""):  # run as `python bench/demo_seeds.py` from a checkout
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.common import parser
 from haskond.core import Localizer, PoseRecord
 from haskond.radiomap import RadioMap
 from haskond.sessionlog import read_session
@@ -126,10 +129,9 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="demo-seeds", description=__doc__.splitlines()[0])
+    ap = parser(__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0-15", help="e.g. 0-15 or 0,3,10 (default 0-15)")
     ap.add_argument("--particles", type=int, default=1000)
-    ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     args = ap.parse_args(argv)
     m = RadioMap.load(DEMO_MAP)
     runs = [replay_demo(s, args.particles, m) for s in parse_seeds(args.seeds)]
@@ -167,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"all-poses mean {min(means):.3f}-{max(means):.3f} m; settled max "
         f"{overall['settled_max_m']:.2f} m; flagged max {overall['flagged_max_m']:.2f} m, "
-        f"p95 over all seeds {overall['flagged_p95_m_pooled'] or 0.0:.2f} m"
+        f"pooled p95 {overall['flagged_p95_m_pooled'] or 0.0:.2f} m"
     )
     for r in rows:
         for miss in r.flagged_over_3_radius:

@@ -17,11 +17,20 @@ from __future__ import annotations
 
 import functools
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from bench.demo_seeds import (
+from haskond.core import PoseRecord
+from haskond.radiomap import RadioMap
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # `bench` is a folder of the checkout, not an installed package
+    sys.path.insert(0, str(ROOT))
+
+from bench.demo_seeds import (  # noqa: E402
     DEMO_MAP,
     SETTLED_AFTER,
     DemoReplay,
@@ -31,9 +40,7 @@ from bench.demo_seeds import (
     parse_seeds,
     replay_demo,
 )
-from bench.demo_seeds import main as demo_main
-from haskond.core import PoseRecord
-from haskond.radiomap import RadioMap
+from bench.demo_seeds import main as demo_main  # noqa: E402
 
 SEEDS = range(16)
 

@@ -18,15 +18,22 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-from bench.synthetic import PAPER_ROBOT_XY_M, SyntheticWorld, observe, paper_world
 from haskond.filter import ParticleFilter
 from haskond.measurement import MeasurementModel, MeasurementOptions
 from haskond.radiomap import RadioMap
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # `bench` is a folder of the checkout, not an installed package
+    sys.path.insert(0, str(ROOT))
+
+from bench.synthetic import PAPER_ROBOT_XY_M, SyntheticWorld, observe, paper_world  # noqa: E402
 
 
 @functools.cache
