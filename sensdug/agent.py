@@ -1,0 +1,375 @@
+"""SensDug, the sensor-node agent: scan -> message -> durable outbox -> KONSENS -> ack.
+
+[IO] two threads around pure parts:
+
+* the scan loop (the caller's thread) runs :class:`haskond.scanner.Scanner` every
+  ``interval_s``, turns each scan into one :class:`~sensdug.protocol.NodeMessage`
+  (:func:`message_from_scan`) and puts its line into the :class:`~sensdug.outbox.Outbox`
+  (committed to disk before anything is sent);
+* the sender thread connects to KONSENS (TCP, optionally TLS), sends up to ``window``
+  of the oldest queued lines, reads one ack per line and removes a line only on its
+  ``ok`` ack (or a do-not-resend error, logged and counted). ``busy`` /
+  ``db_unavailable`` and any connection failure wait a capped exponential backoff with
+  jitter (:class:`Backoff`, seeded RNG injectable) and send the same lines again; KONSENS
+  stores a resent ``msg_id`` once.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import socket
+import ssl
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from haskond.scanner import ScanError, Scanner
+from haskond.wifi import Scan
+from sensdug.config import SensdugConfig, parse_host_port
+from sensdug.notify import Notifier
+from sensdug.outbox import Outbox
+from sensdug.protocol import (
+    DO_NOT_RESEND,
+    MAX_READINGS,
+    RSS_MAX_DBM,
+    RSS_MIN_DBM,
+    NodeMessage,
+    Position,
+    ProtocolError,
+    Reading,
+    decode_ack,
+    encode_line,
+)
+
+__all__ = ["Agent", "AgentStats", "Backoff", "message_from_scan"]
+
+log = logging.getLogger(__name__)
+
+OUTBOX_FILE = "outbox.sqlite3"
+MAX_ACK_BYTES = 4096
+
+
+class Backoff:
+    """Capped exponential backoff with "equal jitter": the n-th delay (n from 0) is drawn
+    uniformly from [d/2, d] with d = min(max_s, base_s * 2**n). ``rng`` is injected
+    (seeded in tests); :meth:`reset` after a success."""
+
+    def __init__(self, base_s: float, max_s: float, rng: random.Random) -> None:
+        self.base_s = base_s
+        self.max_s = max_s
+        self._rng = rng
+        self.attempt = 0
+
+    def next_s(self) -> float:
+        """The next delay in seconds."""
+        d = min(self.max_s, self.base_s * 2.0 ** min(self.attempt, 60))
+        self.attempt += 1
+        return d / 2 + self._rng.random() * d / 2
+
+    def reset(self) -> None:
+        """Back to the first delay."""
+        self.attempt = 0
+
+
+@dataclass(slots=True)
+class AgentStats:
+    """Counters of an :class:`Agent`."""
+
+    scans: int = 0  # scans that became a message
+    scan_failures: int = 0  # scans that raised ScanError
+    skipped_readings: int = 0  # BSS records left out (no dBm, out of range, no freq)
+    sent: int = 0  # lines written to KONSENS (resends included)
+    acked: int = 0  # ok acks
+    rejected: int = 0  # do-not-resend errors: removed, logged
+    retry_later: int = 0  # busy / db_unavailable acks
+    connects: int = 0
+    connect_failures: int = 0
+    disconnects: int = 0  # sessions that ended with an error
+
+
+def message_from_scan(
+    scan: Scan, node: str, msg_id: str, pos: Position | None = None, token: str | None = None
+) -> tuple[NodeMessage, int]:
+    """One WiFi message from a scan (``scan.wall_s`` as ``t``) and the number of BSS
+    records left out: no dBm signal, RSS outside [-120, 0], no frequency. At most
+    :data:`MAX_READINGS` readings (the strongest). Raises ValueError without ``wall_s``."""
+    if scan.wall_s is None:
+        raise ValueError("scan has no wall-clock time")
+    readings: list[Reading] = []
+    skipped = 0
+    for b in scan.bss:
+        s = b.signal_dbm
+        freq = round(b.freq_mhz)
+        if s is None or not RSS_MIN_DBM <= s <= RSS_MAX_DBM or freq <= 0:
+            skipped += 1
+            continue
+        readings.append(Reading(b.bssid, float(s), int(freq), b.ssid[:256]))
+    if len(readings) > MAX_READINGS:
+        readings.sort(key=lambda r: -r.rss)
+        skipped += len(readings) - MAX_READINGS
+        readings = readings[:MAX_READINGS]
+    return NodeMessage(
+        msg_id, node, "wifi", float(scan.wall_s), tuple(readings), pos, token
+    ), skipped
+
+
+class _RetryLater(Exception):  # noqa: N818 (flow control inside the sender)
+    pass
+
+
+class Agent:
+    """The agent for ``cfg`` (``cfg.node`` must be set). ``scanner`` defaults to a
+    :class:`Scanner` on ``cfg.iface``; ``rng`` drives the backoff jitter; ``notifier``
+    reports READY / WATCHDOG / STATUS to systemd."""
+
+    def __init__(
+        self,
+        cfg: SensdugConfig,
+        *,
+        scanner: Scanner | None = None,
+        rng: random.Random | None = None,
+        notifier: Notifier | None = None,
+        new_msg_id: Callable[[], str] | None = None,
+    ) -> None:
+        if not cfg.node:
+            raise ValueError("the agent needs a node id")
+        self.cfg = cfg
+        self.node = cfg.node
+        self.stats = AgentStats()
+        self.outbox = Outbox(Path(cfg.state_dir) / OUTBOX_FILE, cfg.outbox_max_bytes)
+        self.scanner = scanner or Scanner(
+            cfg.iface,
+            mode=cfg.scan_mode,  # type: ignore[arg-type]
+            max_age_ms=cfg.max_age_ms,
+        )
+        self._rng = rng or random.Random()
+        self._notifier = notifier or Notifier()
+        self._new_msg_id = new_msg_id or (lambda: f"{self.node}-{uuid.uuid4().hex}")
+        self.stop_event = threading.Event()
+        self._queued = threading.Event()
+        self._sender: threading.Thread | None = None
+        self._sender_progress = 0
+        self.host, self.port = parse_host_port(cfg.konsens, "sensdug.konsens")
+        self._ssl = self._client_ssl() if cfg.tls else None
+
+    def _client_ssl(self) -> ssl.SSLContext:
+        ctx = ssl.create_default_context(cafile=self.cfg.tls_ca)
+        ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+        return ctx
+
+    # ------------------------------------------------------------------ scanning
+
+    def scan_once(self, pos: Position | None = None) -> bool:
+        """Scan, queue the message; False when the scan failed (logged by the scanner)."""
+        try:
+            scan = self.scanner.scan()
+        except ScanError:
+            self.stats.scan_failures += 1
+            return False
+        return self.enqueue_scan(scan, pos)
+
+    def enqueue_scan(self, scan: Scan, pos: Position | None = None) -> bool:
+        """Queue one scan as a message (durably); False when it cannot be encoded.
+
+        A scan too big for one line (long SSIDs, hundreds of APs) keeps its strongest
+        readings that fit; the rest are counted in ``stats.skipped_readings``."""
+        msg, skipped = message_from_scan(
+            scan, self.node, self._new_msg_id(), pos or self.cfg.pos, self.cfg.token
+        )
+        self.stats.skipped_readings += skipped
+        while True:
+            try:
+                line = encode_line(msg)
+            except ProtocolError as err:
+                if err.code != "too_large" or len(msg.readings) < 2:
+                    log.error("scan not queued: %s", err)
+                    return False
+                keep = sorted(msg.readings, key=lambda r: -r.rss)[: len(msg.readings) * 3 // 4]
+                self.stats.skipped_readings += len(msg.readings) - len(keep)
+                msg = replace(msg, readings=tuple(keep))
+                continue
+            return self._put(msg, line)
+
+    def enqueue(self, msg: NodeMessage) -> bool:
+        """Queue any message (WiFi or BT) durably; False (logged) when it is invalid."""
+        try:
+            line = encode_line(msg)
+        except ProtocolError as err:
+            log.error("not queued: %s", err)
+            return False
+        return self._put(msg, line)
+
+    def _put(self, msg: NodeMessage, line: bytes) -> bool:
+        self.outbox.put(msg.msg_id, line)
+        self.stats.scans += 1
+        self._queued.set()
+        return True
+
+    def run(self) -> None:
+        """Scan every ``interval_s`` until :meth:`stop`; READY=1 once the outbox is open
+        and the sender runs; WATCHDOG=1 after each loop that made progress."""
+        self.start_sender()
+        self._notifier.ready(f"node {self.node}, {len(self.outbox)} queued")
+        next_t = time.monotonic()
+        try:
+            while not self.stop_event.is_set():
+                self.scan_once()
+                if self._sender is not None and self._sender.is_alive():
+                    self._notifier.watchdog()
+                self._notifier.status(
+                    f"scans {self.stats.scans}, acked {self.stats.acked}, queued "
+                    f"{len(self.outbox)}, dropped {self.outbox.stats.dropped_total}"
+                )
+                next_t += self.cfg.interval_s
+                delay = next_t - time.monotonic()
+                if delay < 0:  # scans take longer than the interval: no catch-up burst
+                    next_t = time.monotonic()
+                    delay = 0.0
+                self.stop_event.wait(delay)
+        finally:
+            self._notifier.stopping()
+            self.stop()
+
+    def survey(self, n_scans: int, pos: Position, drain_timeout_s: float = 300.0) -> bool:
+        """Queue ``n_scans`` scans tagged ``pos`` (failed scans are retried), then wait
+        until the outbox is empty; True when it drained within ``drain_timeout_s``."""
+        self.start_sender()
+        done = 0
+        while done < n_scans and not self.stop_event.is_set():
+            if self.scan_once(pos):
+                done += 1
+            if done < n_scans:
+                self.stop_event.wait(self.cfg.interval_s)
+        ok = self.drain(drain_timeout_s)
+        self.stop()
+        return ok
+
+    def drain(self, timeout_s: float) -> bool:
+        """Wait until every queued message is acknowledged (or dropped); True if so."""
+        deadline = time.monotonic() + timeout_s
+        while len(self.outbox) and time.monotonic() < deadline:
+            if self.stop_event.wait(0.02):
+                break
+        return len(self.outbox) == 0
+
+    def stop(self) -> None:
+        """Stop both loops (the sender finishes its current exchange)."""
+        self.stop_event.set()
+        self._queued.set()
+        if self._sender is not None and self._sender is not threading.current_thread():
+            self._sender.join(self.cfg.connect_timeout_s + self.cfg.ack_timeout_s + 5)
+
+    # ------------------------------------------------------------------ sending
+
+    def start_sender(self) -> None:
+        """Start the sender thread (idempotent)."""
+        if self._sender is None:
+            self._sender = threading.Thread(
+                target=self._send_loop, name="sensdug-send", daemon=True
+            )
+            self._sender.start()
+
+    def _send_loop(self) -> None:
+        backoff = Backoff(self.cfg.backoff_s, self.cfg.backoff_max_s, self._rng)
+        while not self.stop_event.is_set():
+            if not len(self.outbox):
+                self._queued.wait(1.0)
+                self._queued.clear()
+                continue
+            try:
+                sock = self._connect()
+            except OSError as err:
+                self.stats.connect_failures += 1
+                delay = backoff.next_s()
+                log.log(
+                    logging.WARNING if backoff.attempt == 1 else logging.DEBUG,
+                    "cannot reach KONSENS at %s:%d (%s); retrying in %.2f s",
+                    self.host,
+                    self.port,
+                    err,
+                    delay,
+                )
+                self.stop_event.wait(delay)
+                continue
+            self.stats.connects += 1
+            try:
+                self._session(sock, backoff)
+            except (OSError, ProtocolError) as err:
+                self.stats.disconnects += 1
+                delay = backoff.next_s()
+                log.warning("KONSENS connection lost (%s); reconnecting in %.2f s", err, delay)
+                self.stop_event.wait(delay)
+            finally:
+                sock.close()
+
+    def _connect(self) -> socket.socket:
+        sock = socket.create_connection((self.host, self.port), self.cfg.connect_timeout_s)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if self._ssl is not None:
+                sock = self._ssl.wrap_socket(
+                    sock, server_hostname=self.cfg.tls_server_name or self.host
+                )
+            sock.settimeout(self.cfg.ack_timeout_s)
+        except BaseException:
+            sock.close()
+            raise
+        log.info(
+            "connected to KONSENS at %s:%d%s", self.host, self.port, " (TLS)" if self._ssl else ""
+        )
+        return sock
+
+    def _session(self, sock: socket.socket, backoff: Backoff) -> None:
+        rfile = sock.makefile("rb")
+        try:
+            while not self.stop_event.is_set():
+                entries = self.outbox.peek(self.cfg.window)
+                if not entries:
+                    self._queued.wait(1.0)
+                    self._queued.clear()
+                    continue
+                sock.sendall(b"".join(e.line for e in entries))
+                self.stats.sent += len(entries)
+                done: list[str] = []
+                later = False
+                try:
+                    for e in entries:
+                        raw = rfile.readline(MAX_ACK_BYTES)
+                        if not raw.endswith(b"\n"):
+                            raise ConnectionError("KONSENS closed the connection")
+                        ack = decode_ack(raw)
+                        if ack.ack is not None and ack.ack != e.msg_id:
+                            raise ProtocolError(
+                                "invalid", f"ack for {ack.ack!r}, expected {e.msg_id!r}"
+                            )
+                        if ack.ok:
+                            self.stats.acked += 1
+                            done.append(e.msg_id)
+                        elif ack.error in DO_NOT_RESEND:
+                            self.stats.rejected += 1
+                            log.error(
+                                "KONSENS refused %s (%s: %s); dropped",
+                                e.msg_id,
+                                ack.error,
+                                ack.detail,
+                            )
+                            done.append(e.msg_id)
+                        else:
+                            self.stats.retry_later += 1
+                            later = True
+                            log.debug("KONSENS: %s for %s (%s)", ack.error, e.msg_id, ack.detail)
+                finally:
+                    self.outbox.remove(done)
+                if later:
+                    delay = backoff.next_s()
+                    log.info("KONSENS asks to resend later; waiting %.2f s", delay)
+                    self.stop_event.wait(delay)
+                else:
+                    backoff.reset()
+        finally:
+            rfile.close()

@@ -1,0 +1,470 @@
+"""The KONSENS wire protocol: one JSON object a line over TCP, and its ack.
+
+[P] pure: bytes in, records out; no I/O, no clock (the receiver passes ``now_s``).
+docs/konsens-protocol.md is the reference; in short:
+
+* :class:`NodeMessage` (``v``, ``msg_id``, ``node``, ``tech``, ``t``, optional ``pos``,
+  ``readings``, optional ``token``) <-> :func:`encode_line` / :func:`decode_line`;
+  ``decode_line(encode_line(m)) == m`` for every valid ``m``.
+* :class:`Ack` <-> :func:`encode_ack` / :func:`decode_ack`.
+* Every violation raises :class:`ProtocolError` with an error ``code`` (``invalid``,
+  ``too_large``, ...), a ``detail`` naming the field, and the ``msg_id`` when it was
+  readable, so the receiver can answer ``{"ack": msg_id, "ok": false, ...}``.
+* :class:`LineSplitter` cuts a byte stream into lines with a bounded buffer; an overlong
+  line is reported once (:data:`OVERLONG`) and skipped up to its newline.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass
+from typing import Any, Final
+
+__all__ = [
+    "DO_NOT_RESEND",
+    "ERROR_CODES",
+    "MAX_LINE_BYTES",
+    "MAX_MSG_ID_CHARS",
+    "MAX_READINGS",
+    "OVERLONG",
+    "PROTOCOL_VERSION",
+    "RESEND_LATER",
+    "TECHS",
+    "Ack",
+    "LineSplitter",
+    "NodeMessage",
+    "Position",
+    "ProtocolError",
+    "Reading",
+    "decode_ack",
+    "decode_line",
+    "encode_ack",
+    "encode_line",
+]
+
+PROTOCOL_VERSION: Final = 1
+MAX_LINE_BYTES: Final = 64 * 1024  # default line limit, newline excluded
+MAX_READINGS: Final = 1000
+MAX_MSG_ID_CHARS: Final = 128
+MAX_NODE_CHARS: Final = 64
+MAX_SSID_CHARS: Final = 256  # decoded SSIDs are <= 32 bytes; escapes make them longer
+MAX_MAP_CHARS: Final = 128
+MAX_TOKEN_CHARS: Final = 256
+RSS_MIN_DBM: Final = -120.0
+RSS_MAX_DBM: Final = 0.0
+FREQ_MAX_MHZ: Final = 100_000  # 60 GHz band tops out near 70 GHz
+T_MIN_S: Final = 946_684_800.0  # 2000-01-01: a node without a set clock is refused
+MAX_FUTURE_S: Final = 300.0  # default: a node's clock may run this far ahead
+MAX_ABS_COORD_M: Final = 1e6
+TECHS: Final = ("wifi", "bt")
+
+# Error codes: the first three say a resend cannot help, the last two say resend later.
+DO_NOT_RESEND: Final = frozenset({"invalid", "too_large", "unauthorized"})
+RESEND_LATER: Final = frozenset({"busy", "db_unavailable"})
+ERROR_CODES: Final = DO_NOT_RESEND | RESEND_LATER
+
+_MAC = re.compile(r"[0-9a-f]{2}(?::[0-9a-f]{2}){5}")
+_NODE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:@-]*")
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+_MESSAGE_KEYS = frozenset({"v", "msg_id", "node", "tech", "t", "pos", "readings", "token"})
+_POS_KEYS = frozenset({"x", "y", "floor", "map"})
+_WIFI_KEYS = frozenset({"mac", "rss", "freq", "ssid"})
+_BT_KEYS = frozenset({"mac", "rss"})
+
+
+class ProtocolError(ValueError):
+    """A line that breaks the protocol: ``code`` (one of :data:`ERROR_CODES`), ``detail``
+    (what and where), ``msg_id`` (the message's id when readable, else None)."""
+
+    def __init__(self, code: str, detail: str, msg_id: str | None = None) -> None:
+        super().__init__(f"{code}: {detail}")
+        self.code = code
+        self.detail = detail
+        self.msg_id = msg_id
+
+
+@dataclass(frozen=True, slots=True)
+class Position:
+    """Where the node stood: ``x``, ``y`` in m in map ``map``'s frame, on ``floor``."""
+
+    x: float
+    y: float
+    floor: int
+    map: str
+
+
+@dataclass(frozen=True, slots=True)
+class Reading:
+    """One heard transmitter: ``mac`` lower-case ``aa:bb:cc:dd:ee:ff``, ``rss`` in dBm;
+    for WiFi ``freq`` (MHz) and ``ssid`` (``""`` when hidden), for BT both None."""
+
+    mac: str
+    rss: float
+    freq: int | None = None
+    ssid: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class NodeMessage:
+    """One scan of one node. ``t`` Unix seconds (the node's clock); ``token`` is the
+    optional per-node secret (never stored)."""
+
+    msg_id: str
+    node: str
+    tech: str
+    t: float
+    readings: tuple[Reading, ...]
+    pos: Position | None = None
+    token: str | None = None
+    v: int = PROTOCOL_VERSION
+
+
+@dataclass(frozen=True, slots=True)
+class Ack:
+    """The answer to one line: ``ok`` with the ``ack``'ed msg_id, or an error ``code``
+    (then ``ack`` may be None when the line had no readable msg_id) and ``detail``."""
+
+    ack: str | None
+    ok: bool
+    error: str | None = None
+    detail: str | None = None
+
+    @property
+    def resend(self) -> bool:
+        """True when the sender should keep the message and try again later."""
+        return not self.ok and self.error in RESEND_LATER
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _invalid(detail: str, msg_id: str | None) -> ProtocolError:
+    return ProtocolError("invalid", detail, msg_id)
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _finite(v: object, name: str, msg_id: str | None) -> float:
+    if not _is_number(v):
+        raise _invalid(f"{name} must be a number, not {type(v).__name__}", msg_id)
+    f = float(v)  # type: ignore[arg-type]
+    if not math.isfinite(f):
+        raise _invalid(f"{name} must be finite", msg_id)
+    return f
+
+
+def _integer(v: object, name: str, msg_id: str | None) -> int:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise _invalid(f"{name} must be an integer, not {type(v).__name__}", msg_id)
+    if isinstance(v, float):
+        if not v.is_integer():
+            raise _invalid(f"{name} must be an integer, not {v!r}", msg_id)
+        return int(v)
+    return v
+
+
+def _text(v: object, name: str, max_chars: int, msg_id: str | None, empty: bool = False) -> str:
+    if not isinstance(v, str):
+        raise _invalid(f"{name} must be a string, not {type(v).__name__}", msg_id)
+    if not v and not empty:
+        raise _invalid(f"{name} must not be empty", msg_id)
+    if len(v) > max_chars:
+        raise _invalid(f"{name} longer than {max_chars} characters", msg_id)
+    return v
+
+
+def _check_msg_id(v: object) -> str:
+    s = _text(v, "msg_id", MAX_MSG_ID_CHARS, None)
+    if _CONTROL.search(s):
+        raise _invalid("msg_id contains a control character", None)
+    return s
+
+
+def _check_node(v: object, msg_id: str) -> str:
+    s = _text(v, "node", MAX_NODE_CHARS, msg_id)
+    if not _NODE.fullmatch(s):
+        raise _invalid("node must match [A-Za-z0-9][A-Za-z0-9._:@-]*", msg_id)
+    return s
+
+
+def _check_t(v: object, msg_id: str, now_s: float | None, max_future_s: float) -> float:
+    t = _finite(v, "t", msg_id)
+    if t < T_MIN_S:
+        raise _invalid(f"t {t:.3f} is before 2000-01-01: the node's clock is not set", msg_id)
+    if now_s is not None and t > now_s + max_future_s:
+        raise _invalid(f"t is {t - now_s:.0f} s in the future (limit {max_future_s:g} s)", msg_id)
+    return t
+
+
+def _check_mac(v: object, name: str, msg_id: str) -> str:
+    if not isinstance(v, str):
+        raise _invalid(f"{name} must be a string, not {type(v).__name__}", msg_id)
+    mac = v.lower()
+    if not _MAC.fullmatch(mac):
+        raise _invalid(f"{name} {v[:40]!r} is not a MAC aa:bb:cc:dd:ee:ff", msg_id)
+    return mac
+
+
+def _unknown_keys(
+    d: dict[str, Any], allowed: frozenset[str], where: str, msg_id: str | None
+) -> None:
+    extra = set(d) - allowed
+    if extra:
+        raise _invalid(f"unknown field(s) in {where}: {', '.join(sorted(extra))[:200]}", msg_id)
+
+
+def _reading(d: object, i: int, tech: str, msg_id: str) -> Reading:
+    where = f"readings[{i}]"
+    if not isinstance(d, dict):
+        raise _invalid(f"{where} must be an object", msg_id)
+    _unknown_keys(d, _WIFI_KEYS if tech == "wifi" else _BT_KEYS, where, msg_id)
+    for key in ("mac", "rss"):
+        if key not in d:
+            raise _invalid(f"{where}.{key} is missing", msg_id)
+    mac = _check_mac(d["mac"], f"{where}.mac", msg_id)
+    rss = _finite(d["rss"], f"{where}.rss", msg_id)
+    if not RSS_MIN_DBM <= rss <= RSS_MAX_DBM:
+        raise _invalid(f"{where}.rss {rss:g} dBm outside [-120, 0]", msg_id)
+    if tech == "bt":
+        return Reading(mac, rss)
+    for key in ("freq", "ssid"):
+        if key not in d:
+            raise _invalid(f"{where}.{key} is missing (wifi readings carry freq and ssid)", msg_id)
+    freq = _integer(d["freq"], f"{where}.freq", msg_id)
+    if not 0 < freq <= FREQ_MAX_MHZ:
+        raise _invalid(f"{where}.freq {freq} MHz out of range", msg_id)
+    ssid = _text(d["ssid"], f"{where}.ssid", MAX_SSID_CHARS, msg_id, empty=True)
+    return Reading(mac, rss, freq, ssid)
+
+
+def _position(d: object, msg_id: str) -> Position:
+    if not isinstance(d, dict):
+        raise _invalid("pos must be an object", msg_id)
+    _unknown_keys(d, _POS_KEYS, "pos", msg_id)
+    for key in ("x", "y", "floor", "map"):
+        if key not in d:
+            raise _invalid(f"pos.{key} is missing", msg_id)
+    x = _finite(d["x"], "pos.x", msg_id)
+    y = _finite(d["y"], "pos.y", msg_id)
+    if abs(x) > MAX_ABS_COORD_M or abs(y) > MAX_ABS_COORD_M:
+        raise _invalid("pos.x / pos.y beyond 1e6 m", msg_id)
+    floor = _integer(d["floor"], "pos.floor", msg_id)
+    if abs(floor) > 1000:
+        raise _invalid("pos.floor beyond +-1000", msg_id)
+    map_id = _text(d["map"], "pos.map", MAX_MAP_CHARS, msg_id)
+    return Position(x, y, floor, map_id)
+
+
+def _message(
+    d: dict[str, Any], *, now_s: float | None, max_future_s: float, max_readings: int
+) -> NodeMessage:
+    raw_id = d.get("msg_id")
+    msg_id = _check_msg_id(raw_id) if "msg_id" in d else None
+    if msg_id is None:
+        raise _invalid("msg_id is missing", None)
+    _unknown_keys(d, _MESSAGE_KEYS, "message", msg_id)
+    v = d.get("v")
+    if isinstance(v, bool) or v != PROTOCOL_VERSION:
+        raise _invalid(f"unsupported protocol version {v!r} (this server speaks 1)", msg_id)
+    for key in ("node", "tech", "t", "readings"):
+        if key not in d:
+            raise _invalid(f"{key} is missing", msg_id)
+    node = _check_node(d["node"], msg_id)
+    tech = d["tech"]
+    if tech not in TECHS:
+        raise _invalid(f"tech must be one of {', '.join(TECHS)}", msg_id)
+    t = _check_t(d["t"], msg_id, now_s, max_future_s)
+    raw = d["readings"]
+    if not isinstance(raw, list):
+        raise _invalid("readings must be an array", msg_id)
+    if len(raw) > max_readings:
+        raise ProtocolError("too_large", f"{len(raw)} readings (limit {max_readings})", msg_id)
+    readings = tuple(_reading(r, i, tech, msg_id) for i, r in enumerate(raw))
+    pos = None if d.get("pos") is None else _position(d["pos"], msg_id)
+    token = d.get("token")
+    if token is not None:
+        token = _text(token, "token", MAX_TOKEN_CHARS, msg_id)
+    return NodeMessage(msg_id, node, tech, t, readings, pos, token)
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"{name} is not JSON")
+
+
+def _loads(line: bytes | str) -> Any:
+    return json.loads(line, parse_constant=_reject_constant)
+
+
+def decode_line(
+    line: bytes | str,
+    *,
+    now_s: float | None = None,
+    max_future_s: float = MAX_FUTURE_S,
+    max_line_bytes: int = MAX_LINE_BYTES,
+    max_readings: int = MAX_READINGS,
+) -> NodeMessage:
+    """Parse and validate one line (trailing ``\\r\\n`` / ``\\n`` allowed).
+
+    ``now_s`` (Unix s, the receiver's clock) enables the future-timestamp check. Raises
+    :class:`ProtocolError`: ``too_large`` for a line over ``max_line_bytes`` or more than
+    ``max_readings`` readings, ``invalid`` for anything else (bad UTF-8 or JSON, a wrong
+    type or range, an unknown field). MACs are lower-cased; integral floats become ints
+    for ``freq`` and ``floor``.
+    """
+    data = line.encode("utf-8", "surrogatepass") if isinstance(line, str) else line
+    data = data.rstrip(b"\r\n")
+    if len(data) > max_line_bytes:
+        raise ProtocolError("too_large", f"line of {len(data)} bytes (limit {max_line_bytes})")
+    try:
+        doc = _loads(data.decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise _invalid(f"not UTF-8 at byte {err.start}", None) from err
+    except (ValueError, RecursionError) as err:
+        raise _invalid(f"not JSON: {str(err)[:120]}", None) from err
+    if not isinstance(doc, dict):
+        raise _invalid(f"a message is a JSON object, not {type(doc).__name__}", None)
+    return _message(doc, now_s=now_s, max_future_s=max_future_s, max_readings=max_readings)
+
+
+def message_to_dict(m: NodeMessage) -> dict[str, Any]:
+    """The wire object of ``m`` (no validation; :func:`encode_line` validates)."""
+    d: dict[str, Any] = {"v": m.v, "msg_id": m.msg_id, "node": m.node, "tech": m.tech, "t": m.t}
+    if m.pos is not None:
+        p = m.pos
+        d["pos"] = {"x": p.x, "y": p.y, "floor": p.floor, "map": p.map}
+    if m.tech == "bt":
+        d["readings"] = [{"mac": r.mac, "rss": r.rss} for r in m.readings]
+    else:
+        d["readings"] = [
+            {"mac": r.mac, "rss": r.rss, "freq": r.freq, "ssid": r.ssid} for r in m.readings
+        ]
+    if m.token is not None:
+        d["token"] = m.token
+    return d
+
+
+def encode_line(m: NodeMessage, *, max_line_bytes: int = MAX_LINE_BYTES) -> bytes:
+    """``m`` as one UTF-8 JSON line ending in ``\\n``.
+
+    Validates ``m`` exactly as :func:`decode_line` would (without the future check, and
+    ``m`` must already be normalised: lower-case MACs, int freq/floor, float rss/t/x/y);
+    raises :class:`ProtocolError` otherwise, so a sender never queues what KONSENS would
+    refuse.
+    """
+    try:
+        body = json.dumps(
+            message_to_dict(m), ensure_ascii=False, separators=(",", ":"), allow_nan=False
+        ).encode("utf-8", "surrogatepass")
+    except (ValueError, TypeError) as err:
+        raise _invalid(
+            f"cannot encode: {err}", m.msg_id if isinstance(m.msg_id, str) else None
+        ) from err
+    again = decode_line(body, max_line_bytes=max_line_bytes)
+    if again != m:
+        raise _invalid("message is not normalised (see NodeMessage)", again.msg_id)
+    return body + b"\n"
+
+
+def encode_ack(a: Ack) -> bytes:
+    """One ack line: ``{"ack": id, "ok": true}`` or ``{"ack": id|null, "ok": false,
+    "error": code, "detail": text}``."""
+    if a.ok:
+        d: dict[str, Any] = {"ack": a.ack, "ok": True}
+    else:
+        d = {"ack": a.ack, "ok": False, "error": a.error, "detail": a.detail or ""}
+    return (
+        json.dumps(d, ensure_ascii=False, separators=(",", ":")).encode("utf-8", "surrogatepass")
+        + b"\n"
+    )
+
+
+def decode_ack(line: bytes | str) -> Ack:
+    """Parse an ack line; raises :class:`ProtocolError` ("invalid") when it is not one."""
+    try:
+        d = _loads(line)
+    except (ValueError, UnicodeDecodeError) as err:
+        raise _invalid(f"ack is not JSON: {str(err)[:120]}", None) from err
+    if not isinstance(d, dict) or not isinstance(d.get("ok"), bool) or "ack" not in d:
+        raise _invalid("an ack is an object with 'ack' and boolean 'ok'", None)
+    ack = d["ack"]
+    if ack is not None and not isinstance(ack, str):
+        raise _invalid("ack must be a string or null", None)
+    if d["ok"]:
+        return Ack(ack, True)
+    error, detail = d.get("error"), d.get("detail", "")
+    if not isinstance(error, str) or not isinstance(detail, str):
+        raise _invalid("an error ack carries string 'error' and 'detail'", ack)
+    return Ack(ack, False, error, detail)
+
+
+# --------------------------------------------------------------------------- framing
+
+
+class _Overlong:
+    """Marker for a line longer than the splitter's limit (dropped, reported once)."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return "OVERLONG"
+
+
+OVERLONG: Final = _Overlong()
+
+
+class LineSplitter:
+    """Cuts a byte stream into ``\\n``-terminated lines, keeping at most ``max_line_bytes``
+    of a partial line.
+
+    :meth:`feed` returns the complete lines (newline stripped) and :data:`OVERLONG` once
+    for each line that outgrew the limit; the rest of such a line, up to its newline, is
+    discarded. ``pending`` is the number of buffered bytes of the current partial line.
+    """
+
+    def __init__(self, max_line_bytes: int = MAX_LINE_BYTES) -> None:
+        if max_line_bytes < 1:
+            raise ValueError("max_line_bytes must be >= 1")
+        self.max_line_bytes = max_line_bytes
+        self._buf = bytearray()
+        self._discarding = False
+        self.overlong = 0  # count of overlong lines
+
+    @property
+    def pending(self) -> int:
+        """Bytes of the current partial line held (0 between lines or while discarding)."""
+        return len(self._buf)
+
+    @property
+    def mid_line(self) -> bool:
+        """True while a line has started but not ended (also while discarding one)."""
+        return bool(self._buf) or self._discarding
+
+    def feed(self, chunk: bytes) -> list[bytes | _Overlong]:
+        """Lines completed by ``chunk``, in order (see the class docstring)."""
+        out: list[bytes | _Overlong] = []
+        start = 0
+        n = len(chunk)
+        while start < n:
+            nl = chunk.find(b"\n", start)
+            end = n if nl < 0 else nl
+            if self._discarding:
+                if nl >= 0:
+                    self._discarding = False
+            else:
+                self._buf += chunk[start:end]
+                if len(self._buf) > self.max_line_bytes:
+                    self._buf.clear()
+                    self.overlong += 1
+                    out.append(OVERLONG)
+                    self._discarding = nl < 0
+                elif nl >= 0:
+                    out.append(bytes(self._buf))
+                    self._buf.clear()
+            if nl < 0:
+                break
+            start = nl + 1
+        return out
