@@ -65,6 +65,8 @@ def _konsens_serve(args: argparse.Namespace) -> int:
             loop.add_signal_handler(sig, stop.set)
         notifier = Notifier()
         await server.start()
+        if not await server.wait_db(cfg.db_timeout_s):
+            log.warning("serving without MongoDB for now: answering db_unavailable")
         print(f"konsens: listening on {cfg.listen.rpartition(':')[0]}:{server.port}", flush=True)
         notifier.ready(f"listening on port {server.port}")
         period = notifier.watchdog_period_s

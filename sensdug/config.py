@@ -28,10 +28,12 @@ __all__ = [
 ]
 
 
-def parse_host_port(text: str, key: str = "address") -> tuple[str, int]:
-    """``HOST:PORT`` (``[v6]:PORT`` for IPv6) -> (host, port); ConfigError naming ``key``."""
+def parse_host_port(text: str, key: str = "address", any_port: bool = False) -> tuple[str, int]:
+    """``HOST:PORT`` (``[v6]:PORT`` for IPv6) -> (host, port); ConfigError naming ``key``.
+    ``any_port`` admits port 0 (bind: any free port)."""
     host, sep, port = text.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+    low = 0 if any_port else 1
+    if not sep or not host or not port.isdigit() or not low <= int(port) < 65536:
         raise ConfigError(f"{key}: expected HOST:PORT, got {text!r}")
     if host.startswith("[") and host.endswith("]"):
         host = host[1:-1]
@@ -63,7 +65,7 @@ class KonsensConfig:
     tokens: Mapping[str, str] = field(default_factory=dict)  # node -> token; empty = no auth
 
     def __post_init__(self) -> None:
-        parse_host_port(self.listen, "konsens.listen")
+        parse_host_port(self.listen, "konsens.listen", any_port=True)
         for name in (
             "max_line_bytes", "max_connections", "flood_window", "flood_errors",
             "max_pending", "max_inflight_per_connection", "batch_max", "writers",

@@ -243,14 +243,17 @@ class Konsens:
         self._server: asyncio.Server | None = None
         self._batcher: _Batcher | None = None
         self._conns: set[asyncio.Task[Any]] = set()
+        self._writers: set[asyncio.StreamWriter] = set()
+        self._ssl: ssl.SSLContext | None = None
         self.port = 0
 
     async def start(self) -> None:
         """Bind and begin serving; MongoDB may still be down (probed in the background)."""
-        host, port = parse_host_port(self.cfg.listen, "konsens.listen")
+        host, port = parse_host_port(self.cfg.listen, "konsens.listen", any_port=True)
         ctx = None
         if self.cfg.tls_cert and self.cfg.tls_key:
             ctx = server_ssl_context(self.cfg.tls_cert, self.cfg.tls_key)
+        self._ssl = ctx
         self._batcher = _Batcher(self._store, self.cfg, self.stats)
         self._batcher.start()
         self._server = await asyncio.start_server(
@@ -293,6 +296,10 @@ class Konsens:
                 await self._server.wait_closed()
         if self._batcher is not None:
             await self._batcher.close()
+        for w in list(self._writers):
+            w.transport.abort()
+        for _ in range(5):  # let cancelled connections' transports finish closing
+            await asyncio.sleep(0.01)
         self._store.close()
         log.info("KONSENS stopped: %s", self.stats)
 
@@ -301,6 +308,15 @@ class Konsens:
     async def _on_connect(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         task = asyncio.current_task()
         assert task is not None
+        self._writers.add(writer)
+        try:
+            await self._connection(task, reader, writer)
+        finally:
+            self._writers.discard(writer)
+
+    async def _connection(
+        self, task: asyncio.Task[Any], reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
         peer = writer.get_extra_info("peername")
         if self.stats.active >= self.cfg.max_connections:
             self.stats.refused_limit += 1
@@ -323,6 +339,8 @@ class Konsens:
             await self._serve(reader, writer, peer)
         except (ConnectionError, ssl.SSLError, OSError) as err:
             log.debug("connection %s ended: %s", peer, err)
+        except asyncio.CancelledError:
+            pass  # close() ends every connection; asyncio's callback must not see this
         finally:
             self.stats.active -= 1
             self._conns.discard(task)
@@ -455,9 +473,11 @@ class Konsens:
 
 
 async def _close(writer: asyncio.StreamWriter) -> None:
-    with contextlib.suppress(Exception):
+    try:
         writer.close()
         await asyncio.wait_for(writer.wait_closed(), 2.0)
+    except Exception:
+        writer.transport.abort()
 
 
 def _redact(uri: str) -> str:

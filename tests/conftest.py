@@ -7,6 +7,9 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, settings
 
+# Real-part fixtures (MongoDB wire server, KONSENS) shared by test modules.
+pytest_plugins = ["realparts_mongo", "realparts_konsens"]
+
 ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "tests" / "data"
 

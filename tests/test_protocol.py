@@ -95,34 +95,37 @@ BAD: list[tuple[Any, str, str]] = [
         good(readings=[{"mac": "aa:bb:cc:dd:ee:01", "rss": 5, "freq": 2412, "ssid": ""}]),
         "invalid",
         "outside [-120, 0]",
-    ),  # fmt: skip
+    ),
     (
         good(readings=[{"mac": "aa:bb:cc:dd:ee:01", "rss": -121, "freq": 2412, "ssid": ""}]),
         "invalid",
         "outside",
-    ),  # fmt: skip
+    ),
     (
         good(readings=[{"mac": "aa:bb:cc:dd:ee:01", "rss": True, "freq": 2412, "ssid": ""}]),
         "invalid",
         "rss must be a number",
-    ),  # fmt: skip
+    ),
     (
         good(readings=[{"mac": "aa:bb:cc:dd:ee:01", "rss": -50, "ssid": ""}]),
         "invalid",
         "freq is missing",
-    ),  # fmt: skip
+    ),
     (
         good(readings=[{"mac": "aa:bb:cc:dd:ee:01", "rss": -50, "freq": 2412.5, "ssid": ""}]),
         "invalid",
         "freq must be an integer",
-    ),  # fmt: skip
+    ),
     (good(tech="bt", readings=BT_WITH_FREQ), "invalid", "unknown field(s) in readings[0]: freq"),
     (good(pos={"x": 1, "y": 2, "floor": 0}), "invalid", "pos.map is missing"),
     (good(pos={"x": 1, "y": 2, "floor": 0.5, "map": "m"}), "invalid", "pos.floor"),
     (good(extra=1), "invalid", "unknown field(s) in message: extra"),
     (good(token=""), "invalid", "token must not be empty"),
-    (good(tech="bt", readings=[{"mac": "aa:bb:cc:dd:ee:02", "rss": -80}] * 1001), "too_large",
-     "1001 readings"),  # fmt: skip
+    (
+        good(tech="bt", readings=[{"mac": "aa:bb:cc:dd:ee:02", "rss": -80}] * 1001),
+        "too_large",
+        "1001 readings",
+    ),
 ]
 
 
