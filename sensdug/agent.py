@@ -238,13 +238,19 @@ class Agent:
         """Queue ``n_scans`` scans tagged ``pos`` (failed scans are retried), then wait
         until the outbox is empty; True when it drained within ``drain_timeout_s``."""
         self.start_sender()
-        done = 0
+        done = failed = 0
         while done < n_scans and not self.stop_event.is_set():
             if self.scan_once(pos):
                 done += 1
+            else:
+                failed += 1
+                if failed > 2 * n_scans + 5:
+                    log.error("survey: %d scans failed; giving up after %d of %d", failed,
+                              done, n_scans)  # fmt: skip
+                    break
             if done < n_scans:
                 self.stop_event.wait(self.cfg.interval_s)
-        ok = self.drain(drain_timeout_s)
+        ok = self.drain(drain_timeout_s) and done == n_scans
         self.stop()
         return ok
 

@@ -1,0 +1,496 @@
+"""SensDug: outbox, backoff, and the agent end to end (fake ``iw`` on PATH -> real
+scanner subprocess path -> SQLite outbox -> real TCP -> KONSENS -> nx-27017), including
+the outage tests: KONSENS stopped and restarted, MongoDB stopped and restarted, the
+agent killed between MongoDB's write and the ack."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+from realparts_konsens import client_context, konsens_config, make_cert, wait_for
+from realparts_mongo import MongoServer, free_port
+from test_scanner import SIX, FakeIw
+
+from haskond.errors import ConfigError
+from haskond.wifi import BSS, Scan
+from sensdug.agent import Agent, Backoff, message_from_scan
+from sensdug.config import SensdugConfig, parse_sensdug_config
+from sensdug.konsens import KonsensInThread
+from sensdug.notify import Notifier
+from sensdug.outbox import Outbox
+from sensdug.protocol import NodeMessage, Position, Reading
+from sensdug.store import COLLECTIONS
+
+WIFI, BT = COLLECTIONS["wifi"], COLLECTIONS["bt"]
+SENSDUG = [sys.executable, "-c", "from sensdug.cli import sensdug_main as m; raise SystemExit(m())"]
+
+
+@pytest.fixture
+def fake_iw(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> FakeIw:
+    """tests/fake_iw.py as ``iw`` first on PATH, printing a 6-AP capture for every scan."""
+    root = tmp_path / "iw"
+    root.mkdir()
+    fake = FakeIw(root)
+    fake.program(trigger=[SIX])
+    monkeypatch.setenv("PATH", f"{fake.bin}{os.pathsep}{os.environ.get('PATH', '')}")
+    monkeypatch.setenv("FAKE_IW_CONTROL", str(fake.control))
+    return fake
+
+
+def stored_ids(server: MongoServer, db: str, coll: str = WIFI) -> list[str]:
+    with server.client() as c:
+        return [d["_id"] for d in c[db][coll].find({}, {"_id": 1})]
+
+
+def agent_config(tmp_path: Path, port: int, **over: Any) -> SensdugConfig:
+    return replace(
+        SensdugConfig(
+            konsens=f"127.0.0.1:{port}",
+            node="n1",
+            iface="wlan0",
+            interval_s=0.02,
+            state_dir=str(tmp_path / "state"),
+            backoff_s=0.02,
+            backoff_max_s=0.2,
+            connect_timeout_s=2.0,
+            ack_timeout_s=10.0,
+        ),
+        **over,
+    )
+
+
+def drain(agent: Agent) -> None:
+    """Send what a stopped agent left queued, from a new agent on its state dir (as after
+    a restart); asserts the outbox empties."""
+    agent.outbox.close()
+    rest = Agent(agent.cfg, rng=random.Random(99))
+    rest.start_sender()
+    try:
+        assert rest.drain(30), f"{len(rest.outbox)} messages not acknowledged"
+    finally:
+        rest.stop()
+        rest.outbox.close()
+
+
+class Running:
+    """An agent's scan loop in a thread; ``stop()`` ends it."""
+
+    def __init__(self, agent: Agent) -> None:
+        self.agent = agent
+        self.thread = threading.Thread(target=agent.run, name="agent")
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.agent.stop()
+        self.thread.join(30)
+        assert not self.thread.is_alive()
+
+
+@pytest.fixture
+def running() -> Iterator[list[Running]]:
+    started: list[Running] = []
+    yield started
+    for r in started:
+        r.stop()
+        r.agent.outbox.close()
+
+
+# --------------------------------------------------------------------------- pure parts
+
+
+def test_backoff_is_capped_jittered_and_seeded() -> None:
+    a = Backoff(0.5, 8.0, random.Random(7))
+    delays = [a.next_s() for _ in range(10)]
+    caps = [min(8.0, 0.5 * 2**n) for n in range(10)]
+    assert all(c / 2 <= d <= c for d, c in zip(delays, caps, strict=True))
+    assert len(set(delays)) == 10  # jittered
+    b = Backoff(0.5, 8.0, random.Random(7))
+    assert [b.next_s() for _ in range(10)] == delays  # seeded: the same every run
+    b.reset()
+    assert 0.25 <= b.next_s() <= 0.5
+
+
+def test_message_from_scan_skips_what_the_protocol_refuses() -> None:
+    scan = Scan(
+        1.0,
+        1_765_000_000.5,
+        "wlan0",
+        (
+            BSS("aa:bb:cc:dd:ee:01", "lab", 2412.0, -48.0),
+            BSS("aa:bb:cc:dd:ee:02", "", 5180.0, None),  # no dBm
+            BSS("aa:bb:cc:dd:ee:03", "x", 0.0, -70.0),  # no frequency
+            BSS("aa:bb:cc:dd:ee:04", "hot", 2437.0, 3.0),  # above 0 dBm
+        ),
+    )
+    pos = Position(1.0, 2.0, 0, "lab")
+    m, skipped = message_from_scan(scan, "n1", "n1-1", pos)
+    assert m == NodeMessage(
+        "n1-1",
+        "n1",
+        "wifi",
+        1_765_000_000.5,
+        (Reading("aa:bb:cc:dd:ee:01", -48.0, 2412, "lab"),),
+        pos,
+    )
+    assert skipped == 3
+
+
+def test_outbox_is_durable_bounded_and_drops_the_oldest(tmp_path: Path) -> None:
+    path = tmp_path / "o.sqlite3"
+    box = Outbox(path, max_bytes=65536)
+    line = b"x" * 1000 + b"\n"
+    for i in range(100):
+        box.put(f"m{i}", line)
+    box.put("m99", line)  # the same msg_id again: ignored
+    assert box.size_bytes <= 65536
+    kept = [e.msg_id for e in box.peek(1000)]
+    assert kept == [f"m{i}" for i in range(100 - len(kept), 100)]  # the newest survive
+    assert box.stats.dropped == 100 - len(kept) > 0
+    assert box.remove(["m99", "nope"]) == 1
+    box.close()
+    again = Outbox(path, max_bytes=65536)  # reopened, as after a reboot
+    assert [e.msg_id for e in again.peek(1000)] == kept[:-1]
+    assert again.stats.dropped_total == 100 - len(kept)
+    assert again.peek(2, after_seq=again.peek(1)[0].seq)[0].msg_id == kept[1]
+    again.close()
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ("[sensdug]\nintervall_s = 3\n", "sensdug.intervall_s: unknown key"),
+        ('[sensdug]\ninterval_s = "3"\n', "sensdug.interval_s: expected float"),
+        ("[sensdug]\ninterval_s = 0\n", "sensdug.interval_s: must be > 0"),
+        ('[sensdug]\nkonsens = "host"\n', "sensdug.konsens: expected HOST:PORT"),
+        ('[sensdug]\nscan_mode = "active"\n', "sensdug.scan_mode"),
+        ("[sensdug.pos]\nx = 1\n", "sensdug.pos.y: missing"),
+        ("[sensdug.pos]\nx = 1\ny = 2\nz = 3\n", "sensdug.pos.z: unknown key"),
+    ],
+)
+def test_config_errors_name_the_key(text: str, words: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_sensdug_config(text)
+    assert words in str(info.value)
+
+
+def test_config_defaults_file_and_flags() -> None:
+    d = parse_sensdug_config()
+    assert (d.konsens, d.iface, d.interval_s, d.outbox_max_bytes) == (
+        "127.0.0.1:7447",
+        "wlan0",
+        10.0,
+        100_000_000,
+    )
+    assert d.token is None and d.tls is False and d.node is None
+    cfg = parse_sensdug_config(
+        '[sensdug]\nnode = "a"\niface = "wlp2s0"\n[sensdug.pos]\nx = 1\ny = 2.5\n',
+        {"node": "b", "interval_s": 2.0, "iface": None},
+    )
+    assert (cfg.node, cfg.iface, cfg.interval_s) == ("b", "wlp2s0", 2.0)
+    assert cfg.pos == Position(1.0, 2.5, 0, "default")
+
+
+# --------------------------------------------------------------------------- end to end
+
+
+def test_agent_forwards_every_scan_once(
+    fake_iw: FakeIw,
+    mongo_server: MongoServer,
+    mongo_db: str,
+    tmp_path: Path,
+    running: list[Running],
+) -> None:
+    with KonsensInThread(konsens_config(mongo_server, mongo_db)) as k:
+        pos = Position(2.4, 3.6, 0, "lab")
+        agent = Agent(agent_config(tmp_path, k.port, pos=pos), rng=random.Random(1))
+        running.append(Running(agent))
+        wait_for(lambda: agent.stats.acked >= 10, what="10 acks")
+        running[0].stop()
+        assert len(agent.outbox) <= 1  # a scan queued just before the stop stays queued
+        drain(agent)
+        ids = stored_ids(mongo_server, mongo_db)
+        assert len(ids) == len(set(ids)) == agent.stats.scans
+        with mongo_server.client() as c:
+            doc = c[mongo_db][WIFI].find_one()
+        assert doc is not None and doc["pos"] == {"x": 2.4, "y": 3.6, "floor": 0, "map": "lab"}
+        assert doc["n_readings"] == 6 and doc["node"] == "n1"
+        assert len(fake_iw.calls()) >= agent.stats.scans
+
+
+def test_konsens_stopped_while_the_agent_scans_then_restarted(
+    fake_iw: FakeIw,
+    mongo_server: MongoServer,
+    mongo_db: str,
+    tmp_path: Path,
+    running: list[Running],
+) -> None:
+    port = free_port()
+    cfg = konsens_config(mongo_server, mongo_db, listen=f"127.0.0.1:{port}")
+    k = KonsensInThread(cfg).start()
+    agent = Agent(agent_config(tmp_path, port), rng=random.Random(2))
+    running.append(Running(agent))
+    wait_for(lambda: agent.stats.acked >= 5, what="first acks")
+    k.stop()
+    acked_before = agent.stats.acked
+    wait_for(lambda: agent.stats.connect_failures >= 3, what="reconnect attempts")
+    wait_for(lambda: len(agent.outbox) >= 10, what="scans queued while KONSENS is down")
+    queued_while_down = len(agent.outbox)
+    k = KonsensInThread(cfg).start()
+    try:
+        wait_for(lambda: agent.stats.acked >= acked_before + queued_while_down, what="resends")
+        running[0].stop()
+        drain(agent)  # the last scans queued before the stop
+        ids = stored_ids(mongo_server, mongo_db)
+        total = agent.stats.scans
+        assert len(ids) == len(set(ids)) == total  # every scan arrived, exactly once
+        print(
+            f"KONSENS outage: {total} scans, {queued_while_down} queued while down, "
+            f"{agent.stats.connect_failures} failed connects, stored {len(ids)}"
+        )
+    finally:
+        k.stop()
+
+
+def test_mongodb_stopped_and_restarted_under_load(
+    fake_iw: FakeIw, own_mongo_server: MongoServer, tmp_path: Path, running: list[Running]
+) -> None:
+    cfg = konsens_config(own_mongo_server, "rfkon", db_timeout_s=0.5, db_retry_s=0.1)
+    with KonsensInThread(cfg) as k:
+        agents = [
+            Agent(agent_config(tmp_path / f"a{i}", k.port, node=f"n{i}"), rng=random.Random(i))
+            for i in range(3)
+        ]
+        for a in agents:
+            running.append(Running(a))
+        wait_for(lambda: all(a.stats.acked >= 5 for a in agents), what="first acks")
+        own_mongo_server.stop()
+        wait_for(lambda: sum(a.stats.retry_later for a in agents) >= 3, what="db_unavailable")
+        own_mongo_server.start()
+        wait_for(lambda: sum(a.stats.acked for a in agents) >= sum(a.stats.scans for a in agents)
+                 - 3, what="recovery")  # fmt: skip
+        for r in running:
+            r.stop()
+        for a in agents:
+            drain(a)
+        ids = stored_ids(own_mongo_server, "rfkon")
+        scans = sum(a.stats.scans for a in agents)
+        retries = sum(a.stats.retry_later for a in agents)
+        assert len(ids) == len(set(ids)) == scans
+        assert k.stats.db_outages == 1
+        print(
+            f"MongoDB outage: {scans} scans from 3 agents, {retries} db_unavailable acks "
+            f"resent, {k.stats.duplicates} duplicates, stored {len(ids)}"
+        )
+
+
+class AckSwallower:
+    """A TCP proxy that forwards lines to KONSENS and drops every reply: MongoDB has the
+    write, the agent never hears the ack."""
+
+    def __init__(self, upstream_port: int) -> None:
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.upstream_port = upstream_port
+        self._socks: list[socket.socket] = [self.server]
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                down, _ = self.server.accept()
+            except OSError:
+                return
+            up = socket.create_connection(("127.0.0.1", self.upstream_port))
+            self._socks += [down, up]
+            threading.Thread(target=self._pump, args=(down, up), daemon=True).start()
+            threading.Thread(target=self._pump, args=(up, None), daemon=True).start()
+
+    @staticmethod
+    def _pump(src: socket.socket, dst: socket.socket | None) -> None:
+        try:
+            while chunk := src.recv(65536):
+                if dst is not None:
+                    dst.sendall(chunk)
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        for s in self._socks:
+            s.close()
+
+
+def test_agent_killed_between_write_and_ack_resends_without_duplicates(
+    fake_iw: FakeIw, mongo_server: MongoServer, mongo_db: str, tmp_path: Path
+) -> None:
+    state = tmp_path / "state"
+    with KonsensInThread(konsens_config(mongo_server, mongo_db)) as k:
+        proxy = AckSwallower(k.port)
+        try:
+            conf = tmp_path / "s.toml"  # no ack in 0.3 s: resend (on a new connection)
+            conf.write_text("[sensdug]\nack_timeout_s = 0.3\nbackoff_s = 0.05\n")
+            argv = [*SENSDUG, "survey", "--x", "1.5", "--y", "3", "--scans", "8", "--node",
+                    "n7", "--interval", "0.01", "--state-dir", str(state), "--konsens",
+                    f"127.0.0.1:{proxy.port}", "--config", str(conf)]  # fmt: skip
+            proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            try:
+                wait_for(lambda: len(stored_ids(mongo_server, mongo_db)) == 8,
+                         what="8 writes that the agent never hears acked")  # fmt: skip
+            finally:
+                proc.send_signal(signal.SIGKILL)
+                proc.communicate(timeout=30)
+        finally:
+            proxy.close()
+        written = sorted(stored_ids(mongo_server, mongo_db))
+        dups_before = k.stats.duplicates  # resends after ack timeouts, before the kill
+        box = Outbox(state / "outbox.sqlite3")
+        queued = sorted(e.msg_id for e in box.peek(100))
+        box.close()
+        assert queued == written  # killed: all 8 still in the outbox, none acknowledged
+        # restart, straight to KONSENS: the 8 are resent, then 2 new scans
+        argv = [*SENSDUG, "survey", "--x", "1.5", "--y", "3", "--scans", "2", "--node", "n7",
+                "--interval", "0.01", "--state-dir", str(state), "--konsens",
+                f"127.0.0.1:{k.port}"]  # fmt: skip
+        r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert "acked 10, still queued 0" in r.stdout
+        ids = stored_ids(mongo_server, mongo_db)
+        assert len(ids) == len(set(ids)) == 10 and set(written) <= set(ids)
+        assert k.stats.duplicates - dups_before == 8
+        print(
+            f"killed before ack: 8 written, {dups_before} resent before the kill, 8 after "
+            f"the restart, all acknowledged as duplicates; {len(ids)} stored"
+        )
+        with mongo_server.client() as c:
+            doc = c[mongo_db][WIFI].find_one()
+        assert doc is not None and doc["pos"] == {"x": 1.5, "y": 3.0, "floor": 0, "map": "default"}
+
+
+def test_outbox_full_while_konsens_is_down(mongo_server: MongoServer,
+                                          mongo_db: str, tmp_path: Path) -> None:  # fmt: skip
+    port = free_port()
+    agent = Agent(agent_config(tmp_path, port, outbox_max_bytes=65536), rng=random.Random(4))
+    assert len(agent.outbox) == 0
+    n = 0
+    scan = Scan(0.0, time.time(), "wlan0", tuple(
+        BSS(f"aa:bb:cc:dd:ee:{i:02x}", f"ssid{i}", 2412.0, -40.0 - i) for i in range(20)
+    ))  # fmt: skip
+    while agent.outbox.stats.dropped == 0:
+        assert agent.enqueue_scan(scan)
+        n += 1
+    kept = len(agent.outbox)
+    assert agent.outbox.stats.dropped == n - kept
+    cfg = konsens_config(mongo_server, mongo_db, listen=f"127.0.0.1:{port}")
+    with KonsensInThread(cfg):
+        agent.start_sender()
+        assert agent.drain(30)
+        agent.stop()
+    assert len(stored_ids(mongo_server, mongo_db)) == kept
+    agent.outbox.close()
+
+
+def test_bt_end_to_end_and_tls_and_token(
+    mongo_server: MongoServer, mongo_db: str, tmp_path: Path
+) -> None:
+    cert, key = make_cert(tmp_path)
+    cfg = konsens_config(mongo_server, mongo_db, tls_cert=str(cert), tls_key=str(key),
+                         tokens={"n1": "s3cret"})  # fmt: skip
+    with KonsensInThread(cfg) as k:
+        acfg = agent_config(tmp_path, k.port, tls=True, tls_ca=str(cert),
+                            tls_server_name="localhost", token="s3cret")  # fmt: skip
+        agent = Agent(acfg, rng=random.Random(5))
+        bt = NodeMessage("n1-bt-1", "n1", "bt", time.time(), (Reading("aa:bb:cc:dd:ee:0a", -77.0),),
+                         token="s3cret")  # fmt: skip
+        assert agent.enqueue(bt)
+        agent.start_sender()
+        assert agent.drain(30)
+        agent.stop()
+        agent.outbox.close()
+        assert agent.stats.acked == 1 and agent.stats.rejected == 0
+    with mongo_server.client() as c:
+        (doc,) = list(c[mongo_db][BT].find())
+    assert doc["readings"] == [{"mac": "aa:bb:cc:dd:ee:0a", "rss": -77.0}] and "token" not in doc
+    assert client_context(cert) is not None
+
+
+def test_rejected_messages_are_dropped_and_counted(
+    mongo_server: MongoServer, mongo_db: str, tmp_path: Path
+) -> None:
+    cfg = konsens_config(mongo_server, mongo_db, tokens={"n1": "right"})
+    with KonsensInThread(cfg) as k:
+        agent = Agent(agent_config(tmp_path, k.port, token="wrong"), rng=random.Random(6))
+        m = NodeMessage("n1-x", "n1", "wifi", time.time(), (), token="wrong")
+        assert agent.enqueue(m)
+        agent.start_sender()
+        assert agent.drain(30)
+        agent.stop()
+        agent.outbox.close()
+        assert agent.stats.rejected == 1 and agent.stats.acked == 0
+    assert stored_ids(mongo_server, mongo_db) == []
+
+
+def test_sd_notify_ready_and_watchdog(
+    fake_iw: FakeIw, mongo_server: MongoServer, mongo_db: str, tmp_path: Path
+) -> None:
+    sock_path = str(tmp_path / "notify.sock")
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+        s.bind(sock_path)
+        s.settimeout(30)
+        notifier = Notifier({"NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "2000000"})
+        assert notifier.watchdog_period_s == 2.0
+        with KonsensInThread(konsens_config(mongo_server, mongo_db)) as k:
+            agent = Agent(agent_config(tmp_path, k.port), notifier=notifier, rng=random.Random(7))
+            r = Running(agent)
+            try:
+                got: list[str] = []
+                while not ("WATCHDOG=1" in got and any(g.startswith("READY=1") for g in got)):
+                    got.append(s.recv(4096).decode())
+                assert got[0].startswith("READY=1\nSTATUS=node n1")
+            finally:
+                r.stop()
+                agent.outbox.close()
+        msgs = []
+        s.settimeout(0.5)
+        try:
+            while True:
+                msgs.append(s.recv(4096).decode())
+        except TimeoutError:
+            pass
+        assert "STOPPING=1" in msgs
+
+
+def test_survey_cli_tags_every_scan(
+    fake_iw: FakeIw, mongo_server: MongoServer, mongo_db: str, tmp_path: Path
+) -> None:
+    fake_iw.program(dump=[SIX])
+    with KonsensInThread(konsens_config(mongo_server, mongo_db)) as k:
+        conf = tmp_path / "sensdug.toml"
+        conf.write_text('[sensdug]\nnode = "robot1"\nscan_mode = "dump"\ninterval_s = 0.01\n')
+        r = subprocess.run(
+            [*SENSDUG, "survey", "--config", str(conf), "--x", "4", "--y", "5", "--floor", "2",
+             "--map", "hall", "--scans", "3", "--state-dir", str(tmp_path / "s"),
+             "--konsens", f"127.0.0.1:{k.port}"],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "3 scans queued at (4, 5) floor 2 map hall; acked 3, still queued 0" in r.stdout
+    assert all(c[-1] == "dump" for c in fake_iw.calls())
+    with mongo_server.client() as c:
+        found = list(c[mongo_db][WIFI].find())
+    assert len(found) == 3
+    assert {json.dumps(d["pos"], sort_keys=True) for d in found} == {
+        json.dumps({"floor": 2, "map": "hall", "x": 4.0, "y": 5.0}, sort_keys=True)
+    }
+    assert {d["node"] for d in found} == {"robot1"}
