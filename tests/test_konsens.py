@@ -459,3 +459,17 @@ def test_config_defaults_file_and_flags() -> None:
     )
     assert (cfg.db, cfg.listen, dict(cfg.tokens)) == ("maps", "127.0.0.1:7001", {"n1": "t"})
     assert cfg.mongo == "mongodb://127.0.0.1:27017"
+
+
+def test_ingest_benchmark_runs_small() -> None:
+    root = Path(__file__).resolve().parent.parent
+    r = subprocess.run(
+        [sys.executable, str(root / "bench" / "konsens_ingest.py"), "--agents", "2",
+         "--messages", "20", "--json"],
+        capture_output=True, text=True, timeout=120, env={**os.environ, "MONGODB_URI": ""},
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    out = __import__("json").loads(r.stdout)
+    assert out["agents"] == 2 and out["messages_per_s"] > 0 and out["ceiling_readings_per_s"] > 0
+    assert out["readings_per_s"] == pytest.approx(out["messages_per_s"] * 30, rel=1e-3)
+    assert out["ratio_to_ceiling"] > 0

@@ -494,3 +494,47 @@ def test_survey_cli_tags_every_scan(
         json.dumps({"floor": 2, "map": "hall", "x": 4.0, "y": 5.0}, sort_keys=True)
     }
     assert {d["node"] for d in found} == {"robot1"}
+
+
+SYSTEMD = Path(__file__).resolve().parent.parent / "systemd"
+
+
+def _uncommented(text: str) -> str:
+    """The example config with every commented-out key and table switched on."""
+    import re
+
+    return re.sub(r"^# (\[[a-z.]+\]$|[a-z_0-9-]+ = )", r"\1", text, flags=re.MULTILINE)
+
+
+def test_example_configs_parse_as_documented() -> None:
+    from sensdug.config import KonsensConfig, parse_konsens_config
+
+    k = (SYSTEMD / "konsens.toml").read_text()
+    assert parse_konsens_config(k) == KonsensConfig()  # the shown values are the defaults
+    full = parse_konsens_config(_uncommented(k))
+    assert full.tls_cert and full.tls_key and len(full.tokens) == 2
+    s = (SYSTEMD / "sensdug.toml").read_text()
+    assert parse_sensdug_config(s) == SensdugConfig()
+    sfull = parse_sensdug_config(_uncommented(s))
+    assert sfull.tls and sfull.token and sfull.pos == Position(2.4, 3.6, 0, "lab")
+
+
+@pytest.mark.parametrize("unit", ["konsens.service", "sensdug.service"])
+def test_unit_files_verify(unit: str, tmp_path: Path) -> None:
+    import shutil
+
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze is missing (Debian: apt install systemd)")
+    text = (SYSTEMD / unit).read_text()
+    assert "ExecStart=/opt/rfkon/venv/bin/" in text and "ProtectSystem=strict" in text
+    if unit == "sensdug.service":
+        assert "AmbientCapabilities=CAP_NET_ADMIN\n" in text
+        assert "CapabilityBoundingSet=CAP_NET_ADMIN\n" in text
+    else:
+        assert "CapabilityBoundingSet=\n" in text
+    venv_bin = Path(sys.executable).parent
+    (tmp_path / unit).write_text(text.replace("/opt/rfkon/venv/bin/", f"{venv_bin}/"))
+    r = subprocess.run([analyze, "verify", str(tmp_path / unit)], capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 0, r.stderr
