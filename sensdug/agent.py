@@ -280,6 +280,12 @@ class Agent:
             self._sender.start()
 
     def _send_loop(self) -> None:
+        try:
+            self._send_until_stopped()
+        finally:
+            self.outbox.close()  # this thread's SQLite connection
+
+    def _send_until_stopped(self) -> None:
         backoff = Backoff(self.cfg.backoff_s, self.cfg.backoff_max_s, self._rng)
         while not self.stop_event.is_set():
             if not len(self.outbox):

@@ -385,8 +385,10 @@ class Konsens:
                     await replies.put(None)  # EOF: answer what was read, then close
                     await replier
                     return
-                had_partial = splitter.mid_line
-                for line in splitter.feed(chunk):
+                lines = splitter.feed(chunk)
+                if lines:  # a line ended: the clock of the one now pending starts now
+                    line_started = loop.time() if splitter.mid_line else None
+                for line in lines:
                     item, error = self._answer(line)
                     if item is None:
                         continue
@@ -407,13 +409,11 @@ class Konsens:
                         await replies.put(None)
                         await replier
                         return
-                if not (had_partial and splitter.mid_line):
-                    line_started = None  # a line ended: the next one's clock starts anew
         finally:
             if not replier.done():
                 replier.cancel()
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await replier
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await replier  # also retrieves a write error that ended it
 
     def _answer(self, line: bytes | object) -> tuple[asyncio.Future[Ack] | Ack | None, bool]:
         """The reply item for one line and whether it is a protocol error."""

@@ -204,6 +204,23 @@ def test_slowloris_is_cut_off_others_unaffected(mongo_server: MongoServer, mongo
         assert other.exchange(wifi_doc("o-late")) == {"ack": "o-late", "ok": True}
 
 
+def test_a_steady_stream_split_mid_line_is_not_slowloris(
+    mongo_server: MongoServer, mongo_db: str
+) -> None:
+    cfg = konsens_config(mongo_server, mongo_db, line_timeout_s=0.5)
+    with KonsensInThread(cfg) as k:
+        c = LineClient(k.port)
+        stream = b"".join(as_line(wifi_doc(f"s{i}", n=2)) for i in range(60))
+        # 100-byte pieces, 5 ms apart: nearly every read ends mid-line, for over 0.5 s
+        for i in range(0, len(stream), 100):
+            c.send(stream[i : i + 100])
+            time.sleep(0.005)
+        assert [a["ack"] if a and a["ok"] else a for a in c.acks(60)] == [
+            f"s{i}" for i in range(60)
+        ]
+        assert k.stats.cut_slow == 0
+
+
 def test_connection_limit(mongo_server: MongoServer, mongo_db: str) -> None:
     with KonsensInThread(konsens_config(mongo_server, mongo_db, max_connections=2)) as k:
         a, b = LineClient(k.port), LineClient(k.port)
