@@ -51,6 +51,7 @@ log = logging.getLogger(__name__)
 
 OUTBOX_FILE = "outbox.sqlite3"
 MAX_ACK_BYTES = 4096
+STOP_WAIT_S = 5.0  # under systemd's TimeoutStopSec (20 s in systemd/sensdug.service)
 
 
 class Backoff:
@@ -262,12 +263,16 @@ class Agent:
                 break
         return len(self.outbox) == 0
 
-    def stop(self) -> None:
-        """Stop both loops (the sender finishes its current exchange)."""
+    def stop(self, timeout_s: float = STOP_WAIT_S) -> None:
+        """Stop both loops; wait up to ``timeout_s`` for the sender to finish its current
+        exchange. A sender still waiting for acks then is abandoned (a daemon thread):
+        its lines stay in the outbox and are resent by the next run."""
         self.stop_event.set()
         self._queued.set()
         if self._sender is not None and self._sender is not threading.current_thread():
-            self._sender.join(self.cfg.connect_timeout_s + self.cfg.ack_timeout_s + 5)
+            self._sender.join(timeout_s)
+            if self._sender.is_alive():
+                log.info("stopping without the acks still awaited; they stay queued")
 
     # ------------------------------------------------------------------ sending
 

@@ -538,3 +538,27 @@ def test_unit_files_verify(unit: str, tmp_path: Path) -> None:
     r = subprocess.run([analyze, "verify", str(tmp_path / unit)], capture_output=True,
                        text=True, timeout=60)  # fmt: skip
     assert r.returncode == 0, r.stderr
+
+
+def test_sensdug_run_cli_until_sigterm(
+    fake_iw: FakeIw, mongo_server: MongoServer, mongo_db: str, tmp_path: Path
+) -> None:
+    state = tmp_path / "state"
+    with KonsensInThread(konsens_config(mongo_server, mongo_db)) as k:
+        proc = subprocess.Popen(
+            [*SENSDUG, "run", "--konsens", f"127.0.0.1:{k.port}", "--node", "cli-node",
+             "--iface", "wlan0", "--interval", "0.02", "--state-dir", str(state)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            wait_for(lambda: len(stored_ids(mongo_server, mongo_db)) >= 5, what="5 stored")
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+        # what was still unacknowledged at the stop goes with the next start
+        drain(Agent(agent_config(tmp_path, k.port, node="cli-node", state_dir=str(state))))
+        ids = stored_ids(mongo_server, mongo_db)
+        assert len(ids) == len(set(ids)) == len(fake_iw.calls())  # one message per iw scan
+        with mongo_server.client() as c:
+            assert {d["node"] for d in c[mongo_db][WIFI].find()} == {"cli-node"}
