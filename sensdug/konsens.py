@@ -148,6 +148,10 @@ class _Batcher:
                     self._down(str(err))
                     self._fail(jobs, "db_unavailable", "MongoDB write failed; resend later")
                     continue
+                except Exception:  # a bug must not stop the writer and strand the acks
+                    log.exception("insert of %d documents failed unexpectedly", len(jobs))
+                    self._fail(jobs, "db_unavailable", "write failed; resend later")
+                    continue
                 self._stats.batches += 1
                 self._stats.stored += res.inserted
                 self._stats.duplicates += res.duplicates
@@ -190,7 +194,7 @@ class _Batcher:
                 continue
             try:
                 await loop.run_in_executor(self._pool, self._store.ensure_indexes)
-            except StoreUnavailable as err:
+            except Exception as err:  # StoreUnavailable, or anything: keep probing
                 if first:
                     log.error(
                         "MongoDB unavailable at start (%s); retrying every %g s",
@@ -476,7 +480,7 @@ async def _close(writer: asyncio.StreamWriter) -> None:
     try:
         writer.close()
         await asyncio.wait_for(writer.wait_closed(), 2.0)
-    except Exception:
+    except Exception:  # a TLS peer that never answers close_notify, a reset
         writer.transport.abort()
 
 
