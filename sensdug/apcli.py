@@ -1,8 +1,8 @@
 """``konsens aps estimate``: access-point positions from KONSENS' stored readings.
 
-[IO] command line (prints). The engineer wires :func:`add_aps_parser` / :func:`run_aps` into
-the ``konsens`` console script; until then ``python -m sensdug.apcli aps estimate ...``
-(:func:`main`). Output format and the fit: ``docs/ap-positions.md``.
+[IO] command line (prints). :func:`add_aps_parser` registers it on the ``konsens`` console
+script (``sensdug.cli.konsens_parser``); ``python -m sensdug.apcli aps estimate ...``
+(:func:`main`) runs it alone. Output format and the fit: ``docs/ap-positions.md``.
 """
 
 from __future__ import annotations

@@ -172,7 +172,8 @@ def test_cli_estimate(mongo_server: MongoServer, seeded_db: str, tmp_path: Path)
 def test_cli_estimate_unreachable_is_exit_1(tmp_path: Path) -> None:
     uri = f"mongodb://127.0.0.1:{free_port()}/?serverSelectionTimeoutMS=300"
     proc = subprocess.run(
-        [sys.executable, "-m", "sensdug.apcli", "aps", "estimate", "--mongo", uri, "--out",
+        [sys.executable, "-c", "import sys; from sensdug.cli import konsens_main; "
+         "sys.exit(konsens_main())", "aps", "estimate", "--mongo", uri, "--out",
          str(tmp_path / "aps.json")],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
