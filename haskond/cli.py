@@ -8,6 +8,7 @@ an exit status.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
 from typing import TYPE_CHECKING, Any
@@ -28,6 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
     _ = sub  # subcommands register here
     _add_replay(sub)
     _add_record(sub)
+    _add_run(sub)
+    _add_listen(sub)
+    _add_config(sub)
     return p
 
 
@@ -244,3 +248,232 @@ def _replay_summary(
         f"{read_stats.unknown_src} unknown sources, {read_stats.truncated} truncated"
     )
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- run
+
+
+def _add_run(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    r = sub.add_parser(
+        "run",
+        help="the live daemon: serial + iw -> particle filter -> MQTT poses",
+        description="Run the live daemon (docs/daemon.md). Flags override the config's keys "
+        "of the same meaning; without --config the documented defaults apply "
+        "(docs/config.md) and only the map is required.",
+    )
+    r.add_argument("--config", metavar="FILE", help="TOML config (docs/config.md)")
+    r.add_argument("--serial", metavar="PORT", help="DSK port (serial.port)")
+    r.add_argument("--iface", metavar="IF", help="WiFi interface (wifi.iface; '' = no scans)")
+    r.add_argument("--map", metavar="FILE", help="radio map JSON file (map.file)")
+    r.add_argument("--mqtt", metavar="URL", help="mqtt://[user@]host[:port] or mqtts://...")
+    r.add_argument("--robot", metavar="ID", help="robot id (robot.id)")
+    r.add_argument("--state-dir", metavar="DIR", help="state directory (state.dir)")
+    r.add_argument("--record", metavar="FILE", help="record the consumed events (record.file)")
+    r.set_defaults(func=_cmd_run)
+
+
+def _run_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    over: dict[str, Any] = {
+        "serial.port": args.serial,
+        "wifi.iface": args.iface,
+        "map.file": args.map,
+        "mqtt.url": args.mqtt,
+        "robot.id": args.robot,
+        "state.dir": args.state_dir,
+        "record.file": args.record,
+    }
+    if args.map is not None:
+        over["map.mongo_uri"] = ""  # --map FILE replaces a configured MongoDB source
+    return over
+
+
+def _load_config(path: str | None, overrides: dict[str, Any] | None = None) -> Any:
+    import os
+    from pathlib import Path
+
+    from haskond.config import parse_config
+
+    text = Path(path).read_text(encoding="utf-8") if path else ""
+    return parse_config(text, os.environ, overrides, name=path or "<flags>")
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    import os
+
+    from haskond.errors import HaskondError
+    from haskond.service import Notifier, setup_logging
+
+    overrides = _run_overrides(args)
+    try:
+        cfg = _load_config(args.config, overrides)
+    except (HaskondError, OSError) as err:
+        print(f"haskond run: error: {err}", file=sys.stderr)
+        return 2
+    level = getattr(logging, cfg.log.level.upper())
+    if args.verbose:
+        level = min(level, logging.WARNING - 10 * min(args.verbose, 2))
+    setup_logging("haskond", level)
+    from haskond.daemon import Daemon
+
+    daemon = Daemon(
+        cfg,
+        config_path=args.config,
+        env=os.environ,
+        overrides=overrides,
+        notifier=Notifier(),
+    )
+    try:
+        return daemon.run()
+    except (HaskondError, OSError) as err:
+        logging.getLogger("haskond").error("start-up failed: %s", err)
+        print(f"haskond run: error: {err}", file=sys.stderr)
+        return 1
+
+
+# --------------------------------------------------------------------------- listen
+
+
+def _add_listen(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    r = sub.add_parser(
+        "listen",
+        help="print poses arriving over MQTT (and robot availability)",
+        description="Subscribe to rfkon/<robot>/pose and /status and print one line per "
+        "message (docs/mqtt.md).",
+    )
+    r.add_argument("--mqtt", required=True, metavar="URL", help="mqtt://[user@]host[:port]")
+    r.add_argument("--robot", default="+", metavar="ID", help="robot id (default: all)")
+    r.add_argument("--json", action="store_true", help="print the messages as JSON lines")
+    r.add_argument("--count", type=_positive_int, metavar="N", help="exit after N poses")
+    r.add_argument("--password-file", metavar="FILE", help="broker password (first line)")
+    r.add_argument("--ca-file", metavar="FILE", help="CA bundle for mqtts://")
+    r.set_defaults(func=_cmd_listen)
+
+
+def _format_pose(msg: dict[str, Any]) -> str:
+    import math
+    import time as _time
+
+    cov = msg.get("cov") or [0.0] * 9
+    sigma = math.sqrt(max(0.0, float(cov[0]) + float(cov[4])))
+    stamp = float(msg.get("stamp", 0.0))
+    when = _time.strftime("%H:%M:%S", _time.localtime(stamp)) + f".{int(stamp * 1000) % 1000:03d}"
+    state = msg.get("localization") or ("converged" if msg.get("converged") else "-")
+    return (
+        f"{msg.get('robot')} {when} x={msg.get('x', 0.0):.2f} y={msg.get('y', 0.0):.2f} m "
+        f"theta={msg.get('theta', 0.0):.2f} rad sigma={sigma:.2f} m {state} "
+        f"ess={msg.get('ess', 0.0):.0f} scan_age={msg.get('scan_age_s')} s"
+    )
+
+
+def _cmd_listen(args: argparse.Namespace) -> int:
+    import json
+    import queue
+    import signal
+
+    from haskond.config import parse_mqtt_url
+    from haskond.errors import HaskondError
+    from haskond.mqtt import MqttLink, Topics, read_secret
+
+    try:
+        endpoint = parse_mqtt_url(args.mqtt, key="--mqtt")
+        password = read_secret(args.password_file) if args.password_file else None
+        topics = Topics.of(args.robot)
+        inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=10000)
+
+        def on_message(topic: str, payload: bytes) -> None:
+            with contextlib.suppress(queue.Full):
+                inbox.put_nowait((topic, payload))
+
+        import os
+
+        link = MqttLink(
+            endpoint,
+            client_id=f"haskond-listen-{os.getpid()}",
+            password=password,
+            ca_file=args.ca_file or "",
+            subscriptions=((topics.pose, 0), (topics.status, 1)),
+            on_message=on_message,
+        ).start()
+    except HaskondError as err:
+        print(f"haskond listen: error: {err}", file=sys.stderr)
+        return 2
+    stop = False
+
+    def on_signal(signum: int, frame: object) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    poses = 0
+    availability: dict[str, str] = {}
+    try:
+        while not stop:
+            link.service()
+            try:
+                topic, payload = inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                msg = json.loads(payload)
+            except ValueError:
+                print(f"haskond listen: {topic}: not JSON", file=sys.stderr)
+                continue
+            if not isinstance(msg, dict):
+                continue
+            if topic.endswith("/status"):
+                robot = topic.split("/")[1]
+                state = str(msg.get("state"))
+                if availability.get(robot) == state:
+                    continue
+                availability[robot] = state
+                if args.json:
+                    print(json.dumps({"topic": topic, **msg}, separators=(",", ":")), flush=True)
+                else:
+                    print(f"{robot} is {state}", flush=True)
+                continue
+            poses += 1
+            if args.json:
+                print(json.dumps(msg, separators=(",", ":")), flush=True)
+            else:
+                print(_format_pose(msg), flush=True)
+            if args.count is not None and poses >= args.count:
+                break
+    finally:
+        link.stop()
+    return 0
+
+
+# --------------------------------------------------------------------------- config
+
+
+def _add_config(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    r = sub.add_parser("config", help="configuration tools")
+    csub = r.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    c = csub.add_parser(
+        "check",
+        help="validate a config file (as haskond run would) without starting",
+        description="Parse and validate FILE with the HASKOND_* environment; exit 0 when "
+        "it is valid, 2 otherwise (the message names the key and the allowed values).",
+    )
+    c.add_argument("file", metavar="FILE")
+    c.add_argument("--show", action="store_true", help="print the effective config as JSON")
+    c.set_defaults(func=_cmd_config_check)
+
+
+def _cmd_config_check(args: argparse.Namespace) -> int:
+    import json
+
+    from haskond.config import to_dict
+    from haskond.errors import HaskondError
+
+    try:
+        cfg = _load_config(args.file)
+    except (HaskondError, OSError) as err:
+        print(f"haskond config check: error: {err}", file=sys.stderr)
+        return 2
+    if args.show:
+        print(json.dumps(to_dict(cfg), indent=2, sort_keys=True))
+    else:
+        print(f"{args.file}: ok")
+    return 0

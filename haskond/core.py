@@ -156,6 +156,9 @@ class Localizer:
         self.parser = FrameParser()
         self.odometry = DiffDrive(geometry)
         self.filter = ParticleFilter(radio_map, n_particles, seed, **dict(filter_options or {}))
+        self._seed = seed
+        self._filter_options = dict(filter_options or {})
+        self._map_swaps = 0
         self.max_scan_age_ms = max_scan_age_ms
         self.publish = publish
         self.flush_m = float(flush_m)
@@ -184,6 +187,31 @@ class Localizer:
             "filter": asdict(self.filter.stats),
             "core": self.core_stats.as_dict(),
         }
+
+    # -- resets (the daemon's initial pose, restart and map reload) --------------------------
+
+    def set_pose(
+        self, x_m: float, y_m: float, theta_rad: float, cov: Sequence[float] | np.ndarray
+    ) -> None:
+        """Re-draw the particles around a pose (3 x 3 ``cov``, m², m·rad, rad²); pending
+        odometry is dropped (it led to the old belief)."""
+        self._pending = (0.0, 0.0, 0.0)
+        self.filter.reset_gaussian(x_m, y_m, theta_rad, cov)
+
+    def set_map(self, radio_map: RadioMap, min_sigma_m: float = 0.1) -> None:
+        """Localise against ``radio_map`` from now on, keeping the pose: a new filter (seeded
+        from the seed and the swap count) drawn around the current estimate, each position
+        sigma at least ``min_sigma_m``. Parser and odometry state carry over."""
+        est = self.filter.estimate()
+        self._map_swaps += 1
+        seed = None if self._seed is None else [self._seed, self._map_swaps]
+        self.filter = ParticleFilter(radio_map, self.filter.n, seed, **self._filter_options)
+        self.map = radio_map
+        self._known = frozenset(radio_map.bssids)
+        cov = np.array(est.cov, dtype=np.float64)
+        floor = np.diag([min_sigma_m**2, min_sigma_m**2, 0.05**2])
+        cov = 0.5 * (cov + cov.T) + floor
+        self.filter.reset_gaussian(est.x, est.y, est.theta, cov)
 
     # -- events -----------------------------------------------------------------------------
 

@@ -1,0 +1,500 @@
+"""The daemon's configuration: TOML text (+ environment + command-line overrides) -> Config.
+
+[P] pure: :func:`parse_config` takes the file's text and an environment mapping; the caller
+(``haskond.cli``) reads the file. Precedence, highest first: command-line overrides
+(``overrides={"serial.port": ...}``), environment ``HASKOND_<SECTION>_<KEY>`` (e.g.
+``HASKOND_MQTT_URL``), the TOML file, the documented defaults (``docs/config.md``). Unknown
+sections or keys and bad values raise :class:`~haskond.errors.ConfigError` naming the key
+path and what is allowed. Every key has a default except the radio map source
+(``map.file`` or ``map.mongo_uri``), so ``haskond run --map FILE`` starts without a file.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any, Literal
+
+from haskond.errors import ConfigError
+from haskond.filter import FilterOptions
+from haskond.measurement import MeasurementOptions
+from haskond.odometry import DEFAULT_GEOMETRY, RobotGeometry
+
+ENV_PREFIX = "HASKOND_"
+_MQTT_URL = re.compile(r"(mqtts?)://(?:([^@/:]+)@)?(\[[0-9A-Fa-f:.]+\]|[^:/@\[\]]+)(?::(\d+))?/?")
+_ROBOT_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")  # one MQTT topic level: no / + # or spaces
+
+
+@dataclass(frozen=True, slots=True)
+class RobotConfig:
+    """``[robot]``: the id (the MQTT topic level) and the wheel geometry."""
+
+    id: str = "robot1"
+    ticks_per_rev: int = DEFAULT_GEOMETRY.ticks_per_rev
+    wheel_radius_m: float = DEFAULT_GEOMETRY.wheel_radius_m
+    wheel_base_m: float = DEFAULT_GEOMETRY.wheel_base_m
+    max_wheel_speed_mps: float = DEFAULT_GEOMETRY.max_wheel_speed_mps
+
+    @property
+    def geometry(self) -> RobotGeometry:
+        """The wheel geometry as the odometry takes it."""
+        return RobotGeometry(
+            self.ticks_per_rev, self.wheel_radius_m, self.wheel_base_m, self.max_wheel_speed_mps
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class SerialConfig:
+    """``[serial]``: the DSK port (path or pyserial URL), 8N1."""
+
+    port: str = "/dev/ttyUSB0"
+    baud: int = 115200
+    silence_timeout_s: float = 3.0
+
+
+@dataclass(frozen=True, slots=True)
+class WifiConfig:
+    """``[wifi]``: the scanned interface (``""``: no scanning) and how often."""
+
+    iface: str = "wlan0"
+    scan_interval_s: float = 2.0
+    mode: Literal["trigger", "dump"] = "trigger"
+    timeout_s: float = 15.0
+    iw: str = "iw"
+    max_scan_age_ms: int = 0  # 0: keep every record iw reports
+
+
+@dataclass(frozen=True, slots=True)
+class MapConfig:
+    """``[map]``: the radio map source, a JSON file or KONSENS' MongoDB (exactly one)."""
+
+    file: str = ""
+    mongo_uri: str = ""
+    mongo_db: str = "rfkon"
+    floor: int | None = None
+    map_id: str = ""
+    min_samples: int = 1
+    reload_retry_s: float = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class FilterConfig:
+    """``[filter]``: particle count, seed, preset, and ``[filter.options]`` overrides."""
+
+    particles: int = 1000
+    seed: int = 0
+    paper: bool = False
+    publish: Literal["scan", "predict"] = "predict"
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def filter_options(self) -> dict[str, Any]:
+        """Keyword options of ``ParticleFilter`` (``paper`` included)."""
+        out = dict(self.options)
+        if self.paper:
+            out["paper"] = True
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class MqttConfig:
+    """``[mqtt]``: broker URL, security, rates and QoS."""
+
+    url: str = "mqtt://127.0.0.1:1883"
+    client_id: str = ""  # "" -> haskond-<robot id>
+    qos: int = 0
+    pose_rate_hz: float = 5.0
+    status_interval_s: float = 5.0
+    keepalive_s: int = 30
+    username: str = ""
+    password_file: str = ""
+    ca_file: str = ""
+    cert_file: str = ""
+    key_file: str = ""
+    tls_insecure: bool = False
+    reconnect_min_s: float = 0.5
+    reconnect_max_s: float = 30.0
+    particles: bool = False
+    particles_rate_hz: float = 1.0
+    particles_max: int = 200
+
+    @property
+    def endpoint(self) -> MqttEndpoint:
+        """The parsed :attr:`url` (``username`` here wins over one in the URL)."""
+        ep = parse_mqtt_url(self.url)
+        if self.username:
+            ep = MqttEndpoint(ep.tls, ep.host, ep.port, self.username)
+        return ep
+
+
+@dataclass(frozen=True, slots=True)
+class StateConfig:
+    """``[state]``: where the last pose is persisted, how often, how long it stays valid."""
+
+    dir: str = "/var/lib/haskond"
+    persist_interval_s: float = 5.0
+    max_age_s: float = 600.0
+
+
+@dataclass(frozen=True, slots=True)
+class RecordConfig:
+    """``[record]``: optional session log of the consumed events, rotated by size."""
+
+    file: str = ""
+    max_bytes: int = 64 * 1024 * 1024
+    keep: int = 5
+
+
+@dataclass(frozen=True, slots=True)
+class LogConfig:
+    """``[log]``: the log level."""
+
+    level: Literal["debug", "info", "warning", "error"] = "info"
+
+
+@dataclass(frozen=True, slots=True)
+class Config:
+    """The whole configuration of ``haskond run``."""
+
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    serial: SerialConfig = field(default_factory=SerialConfig)
+    wifi: WifiConfig = field(default_factory=WifiConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    mqtt: MqttConfig = field(default_factory=MqttConfig)
+    state: StateConfig = field(default_factory=StateConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+
+
+@dataclass(frozen=True, slots=True)
+class MqttEndpoint:
+    """A parsed ``mqtt://[user@]host[:port]`` / ``mqtts://...`` URL."""
+
+    tls: bool
+    host: str
+    port: int
+    username: str = ""
+
+
+_SECTIONS: dict[str, type] = {
+    "robot": RobotConfig,
+    "serial": SerialConfig,
+    "wifi": WifiConfig,
+    "map": MapConfig,
+    "filter": FilterConfig,
+    "mqtt": MqttConfig,
+    "state": StateConfig,
+    "record": RecordConfig,
+    "log": LogConfig,
+}
+
+RELOADABLE = frozenset(
+    {
+        "map.*",
+        "mqtt.pose_rate_hz",
+        "mqtt.status_interval_s",
+        "mqtt.particles",
+        "mqtt.particles_rate_hz",
+        "mqtt.particles_max",
+        "state.persist_interval_s",
+        "state.max_age_s",
+        "log.level",
+    }
+)
+"""Key paths SIGHUP applies without a restart (``map.*``: the whole map section)."""
+
+# Lower bounds (inclusive unless noted) of numeric keys; a value outside fails.
+_POSITIVE = {
+    "robot.ticks_per_rev",
+    "robot.wheel_radius_m",
+    "robot.wheel_base_m",
+    "robot.max_wheel_speed_mps",
+    "serial.baud",
+    "serial.silence_timeout_s",
+    "wifi.timeout_s",
+    "map.min_samples",
+    "map.reload_retry_s",
+    "filter.particles",
+    "mqtt.pose_rate_hz",
+    "mqtt.status_interval_s",
+    "mqtt.keepalive_s",
+    "mqtt.reconnect_min_s",
+    "mqtt.reconnect_max_s",
+    "mqtt.particles_rate_hz",
+    "mqtt.particles_max",
+    "state.persist_interval_s",
+    "state.max_age_s",
+    "record.max_bytes",
+    "record.keep",
+}
+_MIN = {"wifi.scan_interval_s": 0.1, "wifi.max_scan_age_ms": 0}
+_CHOICES = {"mqtt.qos": (0, 1, 2)}
+
+
+def parse_mqtt_url(url: str, key: str = "mqtt.url") -> MqttEndpoint:
+    """``mqtt://[user@]host[:port]`` (port 1883) or ``mqtts://...`` (port 8883).
+
+    No password in the URL (use ``mqtt.password_file``): one would end up in logs and
+    ``ps``. Raises ConfigError naming ``key``.
+    """
+    m = re.fullmatch(
+        r"(mqtts?)://(?:([^@/:]+)@)?(\[[0-9A-Fa-f:.]+\]|[^:/@\[\]]+)(?::(\d+))?/?", url
+    )
+    if not m:
+        if re.match(r"mqtts?://[^@/]*:[^@/]*@", url):
+            raise ConfigError(f"{key}: no password in the URL; use mqtt.password_file")
+        raise ConfigError(
+            f"{key}: {url!r} is not mqtt://[user@]host[:port] or mqtts://[user@]host[:port]"
+        )
+    scheme, user, host, port_text = m.groups()
+    tls = scheme == "mqtts"
+    port = int(port_text) if port_text else (8883 if tls else 1883)
+    if not 0 < port < 65536:
+        raise ConfigError(f"{key}: port {port} is not in 1..65535")
+    return MqttEndpoint(tls, host.strip("[]"), port, user or "")
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _allowed(tp: Any) -> str:
+    """What a value of type ``tp`` may be, for an error message."""
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    if args:
+        tp = args[0]
+    if origin is tuple:
+        return "an array of numbers"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
+        tp, str(tp)
+    )
+
+
+def _coerce(path: str, tp: Any, value: Any, *, from_text: bool) -> Any:
+    """``value`` checked (and, from env/CLI text, converted) against the annotation ``tp``."""
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise ConfigError(f"{path}: {value!r} is not {_allowed(tp)}")
+        return value
+    args = typing.get_args(tp)
+    if origin is not None and type(None) in args:  # X | None: TOML has no null; absent = None
+        inner = next(a for a in args if a is not type(None))
+        return _coerce(path, inner, value, from_text=from_text)
+    if origin is tuple:
+        if not isinstance(value, list | tuple) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value
+        ):
+            raise ConfigError(f"{path}: {value!r} is not {_allowed(tp)}")
+        if len(args) >= 2 and args[1] is not Ellipsis and len(value) != len(args):
+            raise ConfigError(f"{path}: needs {len(args)} numbers, got {len(value)}")
+        return tuple(float(v) for v in value)
+    if from_text and isinstance(value, str) and tp is not str:
+        value = _from_text(path, tp, value)
+    if tp is bool:
+        ok = isinstance(value, bool)
+    elif tp is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif tp is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        if ok:
+            value = float(value)
+            ok = math.isfinite(value)
+    elif tp is str:
+        ok = isinstance(value, str)
+    else:  # pragma: no cover - only the types above are declared
+        ok = isinstance(value, tp)
+    if not ok:
+        raise ConfigError(f"{path}: {value!r} is not {_allowed(tp)}")
+    return value
+
+
+def _from_text(path: str, tp: Any, text: str) -> Any:
+    t = text.strip()
+    if tp is bool:
+        low = t.lower()
+        if low in ("true", "1", "yes", "on"):
+            return True
+        if low in ("false", "0", "no", "off"):
+            return False
+        raise ConfigError(f"{path}: {text!r} is not true or false")
+    try:
+        return int(t) if tp is int else float(t)
+    except ValueError:
+        raise ConfigError(f"{path}: {text!r} is not {_allowed(tp)}") from None
+
+
+def _check_range(path: str, value: Any) -> None:
+    if path in _POSITIVE and not value > 0:
+        raise ConfigError(f"{path}: {value!r} must be > 0")
+    if path in _MIN and value < _MIN[path]:
+        raise ConfigError(f"{path}: {value!r} must be >= {_MIN[path]}")
+    if path in _CHOICES and value not in _CHOICES[path]:
+        allowed = ", ".join(map(str, _CHOICES[path]))
+        raise ConfigError(f"{path}: {value!r} is not one of {allowed}")
+
+
+_OPTION_TYPES: dict[str, Any] = {
+    **_hints(FilterOptions),
+    **_hints(MeasurementOptions),
+}
+
+
+def _filter_options(table: Any) -> dict[str, Any]:
+    if not isinstance(table, Mapping):
+        raise ConfigError("filter.options: must be a table")
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        path = f"filter.options.{key}"
+        tp = _OPTION_TYPES.get(key)
+        if tp is None:
+            raise ConfigError(
+                f"{path}: unknown option; allowed: {', '.join(sorted(_OPTION_TYPES))}"
+            )
+        if key == "temper" and value == "auto":
+            out[key] = value
+            continue
+        if key == "temper":
+            tp = float
+        out[key] = _coerce(path, tp, value, from_text=False)
+    return out
+
+
+def _section(name: str, values: Mapping[str, tuple[Any, str]]) -> Any:
+    """Section ``name`` from ``{key: (value, source)}``; source "file" or where text came from."""
+    cls = _SECTIONS[name]
+    hints = _hints(cls)
+    kwargs: dict[str, Any] = {}
+    for key, (value, source) in values.items():
+        path = f"{name}.{key}"
+        is_options = name == "filter" and key == "options"
+        if key not in hints or (is_options and source != "file"):
+            allowed = ", ".join(f.name for f in fields(cls))
+            where = "" if source == "file" else f" ({source})"
+            raise ConfigError(f"{path}: unknown key{where}; allowed in [{name}]: {allowed}")
+        if is_options:
+            kwargs[key] = _filter_options(value)
+            continue
+        value = _coerce(path, hints[key], value, from_text=source != "file")
+        _check_range(path, value)
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def parse_config(
+    text: str = "",
+    env: Mapping[str, str] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    *,
+    name: str = "<config>",
+) -> Config:
+    """The :class:`Config` of TOML ``text``, ``HASKOND_*`` variables of ``env``, and
+    ``overrides`` (``{"section.key": value}``, from command-line flags; ``None`` values
+    are ignored). Raises ConfigError naming ``name`` (the file) and the key path."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{name}: not valid TOML: {err}") from err
+    merged: dict[str, dict[str, tuple[Any, str]]] = {}
+    for sec, table in doc.items():
+        if sec not in _SECTIONS:
+            raise ConfigError(f"{name}: [{sec}]: unknown section; allowed: {', '.join(_SECTIONS)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{name}: {sec}: must be a table ([{sec}])")
+        merged[sec] = {k: (v, "file") for k, v in table.items()}
+    for var, value in sorted((env or {}).items()):
+        if not var.startswith(ENV_PREFIX):
+            continue
+        sec, _, key = var[len(ENV_PREFIX) :].lower().partition("_")
+        if sec not in _SECTIONS or not key:
+            raise ConfigError(
+                f"{var}: unknown variable; use HASKOND_<SECTION>_<KEY>, sections: "
+                + ", ".join(_SECTIONS)
+            )
+        merged.setdefault(sec, {})[key] = (value, f"environment {var}")
+    for path, value in (overrides or {}).items():
+        if value is None:
+            continue
+        sec, _, key = path.partition(".")
+        if sec not in _SECTIONS:
+            raise ConfigError(f"{path}: unknown section")
+        merged.setdefault(sec, {})[key] = (value, "command line")
+    parts: dict[str, Any] = {}
+    for sec in _SECTIONS:
+        try:
+            parts[sec] = _section(sec, merged.get(sec, {}))
+        except ConfigError as err:
+            raise ConfigError(f"{name}: {err}") from None
+    cfg = Config(**parts)
+    _check_whole(cfg, name)
+    return cfg
+
+
+def _check_whole(cfg: Config, name: str) -> None:
+    if not _ROBOT_ID.match(cfg.robot.id):
+        raise ConfigError(
+            f"{name}: robot.id: {cfg.robot.id!r} must be 1-64 of A-Z a-z 0-9 _ . - "
+            "(it is an MQTT topic level)"
+        )
+    try:
+        cfg.robot.geometry  # noqa: B018 - RobotGeometry validates itself
+    except ConfigError as err:
+        raise ConfigError(f"{name}: {err}") from None
+    m = cfg.map
+    if bool(m.file) == bool(m.mongo_uri):
+        raise ConfigError(
+            f"{name}: map: give exactly one radio map source: map.file (a JSON file, or "
+            "--map FILE) or map.mongo_uri (KONSENS' MongoDB)"
+        )
+    try:
+        parse_mqtt_url(cfg.mqtt.url)
+    except ConfigError as err:
+        raise ConfigError(f"{name}: {err}") from None
+    mq = cfg.mqtt
+    if mq.reconnect_max_s < mq.reconnect_min_s:
+        raise ConfigError(f"{name}: mqtt.reconnect_max_s must be >= mqtt.reconnect_min_s")
+    if (mq.cert_file == "") != (mq.key_file == ""):
+        raise ConfigError(f"{name}: mqtt.cert_file and mqtt.key_file go together")
+    if cfg.wifi.iface and any(c.isspace() for c in cfg.wifi.iface):
+        raise ConfigError(f"{name}: wifi.iface: {cfg.wifi.iface!r} has whitespace")
+    try:
+        FilterOptions(**{k: v for k, v in cfg.filter.options.items() if k in _F_FIELDS})
+    except (TypeError, ValueError) as err:  # pragma: no cover - types are checked above
+        raise ConfigError(f"{name}: filter.options: {err}") from None
+
+
+_F_FIELDS = {f.name for f in fields(FilterOptions)}
+
+
+def changed_keys(old: Config, new: Config) -> tuple[list[str], list[str]]:
+    """Key paths that differ: ``(reloadable, needing a restart)`` (see :data:`RELOADABLE`)."""
+    reload: list[str] = []
+    restart: list[str] = []
+    for sec in _SECTIONS:
+        a, b = getattr(old, sec), getattr(new, sec)
+        for f in fields(a):
+            if getattr(a, f.name) == getattr(b, f.name):
+                continue
+            path = f"{sec}.{f.name}"
+            (reload if path in RELOADABLE or f"{sec}.*" in RELOADABLE else restart).append(path)
+    return reload, restart
+
+
+def to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    """The effective configuration as plain data (for ``haskond config check --show``)."""
+    out: dict[str, dict[str, Any]] = {}
+    for sec in _SECTIONS:
+        part = getattr(cfg, sec)
+        out[sec] = {}
+        for f in fields(part):
+            v = getattr(part, f.name)
+            out[sec][f.name] = dict(v) if isinstance(v, Mapping) else v
+    return out

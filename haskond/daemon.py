@@ -1,0 +1,882 @@
+"""``haskond run``: the live daemon. Threads and a queue around the pure core.
+
+[IO] Threads (``docs/daemon.md``):
+
+* the DSK reader (:class:`~haskond.serialio.SerialReader`) puts ``DskBytes`` on the queue;
+* the scanner thread runs ``iw`` (:meth:`~haskond.scanner.Scanner.capture`) every
+  ``wifi.scan_interval_s`` and puts the raw ``IwText`` on the queue;
+* paho's network thread hands ``initialpose`` messages to the queue;
+* the core loop (the caller's thread, :meth:`Daemon.run`) takes items in order, records the
+  events (``--record``), feeds them to :class:`~haskond.core.Localizer`, publishes poses,
+  keeps the retained status, persists the pose, reloads on SIGHUP and pings the watchdog.
+
+The queue is bounded: a full queue drops the newest item and counts it. Signal handlers only
+set flags; the loop wakes at least every :data:`TICK_S`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import hashlib
+import json
+import logging
+import math
+import os
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from types import FrameType
+from typing import IO, Any
+
+from haskond import __version__
+from haskond.config import Config, changed_keys, parse_config
+from haskond.core import Localizer, PoseRecord
+from haskond.errors import ConfigError, HaskondError, RadioMapError, ScanError
+from haskond.events import DskBytes, Event, IwText
+from haskond.messages import (
+    Health,
+    InitialPose,
+    Localization,
+    MessageError,
+    SavedPose,
+    decode_saved,
+    dumps,
+    encode_saved,
+    parse_initial_pose,
+    particles_message,
+    pose_message,
+    restart_belief,
+    status_offline,
+    status_online,
+)
+from haskond.mqtt import MqttLink, Topics, Will, read_secret
+from haskond.odometry import RobotGeometry
+from haskond.radiomap import RadioMap
+from haskond.serialio import SerialReader
+from haskond.service import Notifier
+from haskond.sessionlog import SessionWriter
+from haskond.wifi import ScanNotPermitted, raise_for_run
+
+log = logging.getLogger(__name__)
+
+QUEUE_SIZE = 4096
+"""Items (DSK chunks, scans, initial poses); at 50 Hz frames that is over a minute."""
+TICK_S = 0.1
+"""The loop's housekeeping period (status, persistence, watchdog, reload)."""
+STATE_FILE = "pose.json"
+STATUS_LINE_S = 1.0
+
+
+# --------------------------------------------------------------------------- map source
+
+
+def load_map(cfg: Config) -> RadioMap:
+    """The configured radio map: ``map.file`` (JSON) or KONSENS' MongoDB (lazy import)."""
+    m = cfg.map
+    if m.file:
+        return RadioMap.load(m.file)
+    from haskond.mapstore import load_radio_map  # type: ignore[import-not-found]
+
+    radio_map: RadioMap = load_radio_map(
+        m.mongo_uri, m.mongo_db, floor=m.floor, map_id=m.map_id or None, min_samples=m.min_samples
+    )
+    return radio_map
+
+
+def map_hash(radio_map: RadioMap) -> str:
+    """16 hex digits identifying a map's content (the persisted pose is only valid on it)."""
+    text = json.dumps(radio_map.to_dict(), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------- state file
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Replace ``path`` with ``text``: temp file in the same directory, fsync, rename, fsync
+    the directory. A crash leaves the old or the new file, never a torn one."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+def read_saved(path: Path) -> SavedPose | None:
+    """The persisted pose, or None when absent or unreadable (logged)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    except OSError as err:
+        log.warning("cannot read the saved pose %s: %s", path, err)
+        return None
+    try:
+        return decode_saved(text)
+    except MessageError as err:
+        log.warning("ignoring the saved pose %s: %s", path, err)
+        return None
+
+
+# --------------------------------------------------------------------------- recording
+
+
+class RotatingRecorder:
+    """Session log of the consumed events, rotated by size: ``FILE``, ``FILE.1`` ... ``FILE.keep``.
+
+    Each file is a complete session log (its own header, the same ``meta`` plus ``part``).
+    :meth:`write` returns the event as written (a timestamp may be raised to keep the log
+    monotonic): the core consumes exactly that, so a replay gives the same poses.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        geometry: RobotGeometry,
+        meta: Mapping[str, Any],
+        *,
+        max_bytes: int,
+        keep: int,
+        created: Callable[[], str],
+    ) -> None:
+        self.path = Path(path)
+        self.geometry = geometry
+        self.meta = dict(meta)
+        self.max_bytes = max_bytes
+        self.keep = keep
+        self._created = created
+        self.part = 0
+        self.rotations = 0
+        self._f: IO[str] | None = None
+        self._writer: SessionWriter | None = None
+        self._open()
+
+    def _open(self) -> None:
+        self._f = open(self.path, "w", encoding="utf-8", newline="\n")  # noqa: SIM115
+        self._writer = SessionWriter(
+            self._f, self.geometry, self._created(), {**self.meta, "part": self.part}
+        )
+
+    def write(self, event: Event) -> Event:
+        """Append ``event``; rotate when the file has reached ``max_bytes``."""
+        assert self._writer is not None and self._f is not None
+        written = self._writer.write(event)
+        if self._f.tell() >= self.max_bytes:
+            self.rotate()
+        return written
+
+    def rotate(self) -> None:
+        """Close the current file, shift the old ones up by one, start a new file."""
+        self.close()
+        for k in range(self.keep - 1, 0, -1):
+            src = self.path.with_name(f"{self.path.name}.{k}")
+            if src.exists():
+                os.replace(src, self.path.with_name(f"{self.path.name}.{k + 1}"))
+        os.replace(self.path, self.path.with_name(f"{self.path.name}.1"))
+        self.part += 1
+        self.rotations += 1
+        self._open()
+
+    def close(self) -> None:
+        """Close the current file (idempotent)."""
+        if self._f is not None:
+            self._f.close()
+        self._f = None
+        self._writer = None
+
+
+# --------------------------------------------------------------------------- daemon
+
+
+@dataclass(frozen=True, slots=True)
+class _InitialPoseMsg:
+    payload: bytes
+
+
+@dataclass(slots=True)
+class DaemonStats:
+    """Counters of the core loop (shown in the status message)."""
+
+    events: int = 0
+    queue_dropped: int = 0  # scans / initial poses lost to a full queue
+    poses: int = 0  # records the core produced
+    published: int = 0  # pose messages published
+    rate_limited: int = 0  # records not published: within 1/pose_rate_hz of the last one
+    offline_replaced: int = 0  # pose messages replaced while the broker was unreachable
+    initialposes: int = 0
+    initialposes_rejected: int = 0
+    map_reloads: int = 0  # maps swapped in
+    map_reload_failures: int = 0
+    reload_requests: int = 0
+    persisted: int = 0
+    persist_failures: int = 0
+    scan_thread_errors: int = 0
+    particles_published: int = 0
+    watchdog_pings: int = 0
+
+
+class _ScanThread:
+    """Runs ``iw`` every interval; hands the raw ``IwText`` to ``put``. Knows its state."""
+
+    def __init__(self, cfg: Config, put: Callable[[Event], bool], stats: DaemonStats) -> None:
+        from haskond.scanner import Scanner  # lazy: only with an interface
+
+        self._make = lambda mode: Scanner(
+            cfg.wifi.iface, mode=mode, iw=cfg.wifi.iw, timeout_s=cfg.wifi.timeout_s
+        )
+        self.scanner = self._make(cfg.wifi.mode)
+        self.interval_s = cfg.wifi.scan_interval_s
+        self._put = put
+        self._stats = stats
+        self.state = "starting"
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"scanner {cfg.wifi.iface}")
+        self._thread.daemon = True
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float) -> None:
+        self._stop.set()
+        self._thread.join(timeout_s)
+
+    def _set_state(self, state: str, detail: str) -> None:
+        if state != self.state:
+            if state == "ok" and self.state == "starting":
+                log.info("WiFi scans on %s work", self.scanner.iface)
+            elif state == "ok":
+                log.warning("WiFi scans on %s work again", self.scanner.iface)
+            else:
+                log.warning("WiFi scan on %s failing (%s): %s", self.scanner.iface, state, detail)
+        self.state = state
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                run = self.scanner.capture()
+            except ScanError as err:
+                self._set_state(type(err).__name__, str(err))
+            except Exception as err:  # a bug in a thread must not go silent
+                self._stats.scan_thread_errors += 1
+                log.exception("scanner thread error")
+                self._set_state("error", str(err))
+            else:
+                self._put(run)
+                try:
+                    raise_for_run(run)
+                    self._set_state("ok", "")
+                except ScanNotPermitted as err:
+                    self._set_state("not_permitted", str(err))
+                    if self.scanner.mode == "trigger":
+                        log.warning(
+                            "iw may not trigger scans on %s (needs CAP_NET_ADMIN); using "
+                            "'scan dump' (cached results) from now on",
+                            self.scanner.iface,
+                        )
+                        self.scanner = self._make("dump")
+                except ScanError as err:
+                    self._set_state(type(err).__name__, str(err))
+            now = time.monotonic()
+            next_t = max(next_t + self.interval_s, now)
+            self._stop.wait(next_t - now)
+
+
+class Daemon:
+    """The live daemon for one :class:`~haskond.config.Config`.
+
+    ``config_path``/``env``/``overrides``: how the config was made, so SIGHUP can re-read
+    it. ``clock``/``wall_clock`` are monotonic and Unix seconds. :meth:`run` returns the
+    exit status.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        config_path: str | None = None,
+        env: Mapping[str, str] | None = None,
+        overrides: Mapping[str, Any] | None = None,
+        notifier: Notifier | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.cfg = cfg
+        self._config_path = config_path
+        self._env = dict(env or {})
+        self._overrides = dict(overrides or {})
+        self.notifier = notifier or Notifier()
+        self._clock = clock
+        self._wall = wall_clock
+        self.stats = DaemonStats()
+        self.topics = Topics.of(cfg.robot.id)
+        self.queue: queue.Queue[Any] = queue.Queue(maxsize=QUEUE_SIZE)
+        self._stop = threading.Event()
+        self._reload = threading.Event()
+        self.offset_s = 0.0  # wall minus monotonic, taken once
+        self.localizer: Localizer | None = None
+        self.map_hash = ""
+        self.map_state = "ok"
+        self._map_retry_at: float | None = None
+        self.reader: SerialReader | None = None
+        self.scan_thread: _ScanThread | None = None
+        self.link: MqttLink | None = None
+        self.recorder: RotatingRecorder | None = None
+        self.started_from = "global"
+        self._localization: Localization = "global"
+        self._ever_converged = False
+        self._last_odom_t: float | None = None
+        self._last_scan_t: float | None = None
+        self._last_pub_t = -math.inf
+        self._pending_pose: str | None = None
+        self._last_converged: PoseRecord | None = None
+        self._persisted_t: float | None = None
+        self._next_persist = 0.0
+        self._next_status = 0.0
+        self._next_status_line = 0.0
+        self._next_watchdog = 0.0
+        self._next_particles = 0.0
+        self._published_times: list[float] = []
+        self._seq = 0
+        self._watchdog_s = self.notifier.watchdog_period_s()
+
+    # -- control -----------------------------------------------------------------------------
+
+    def request_stop(self) -> None:
+        """Stop the loop (signal-safe: sets a flag)."""
+        self._stop.set()
+
+    def request_reload(self) -> None:
+        """Reload the map and the reloadable keys at the next tick (signal-safe)."""
+        self._reload.set()
+
+    def _install_signals(self) -> Callable[[], None]:
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+
+        def on_stop(signum: int, frame: FrameType | None) -> None:
+            self._stop.set()
+
+        def on_hup(signum: int, frame: FrameType | None) -> None:
+            self._reload.set()
+
+        old = {
+            signal.SIGTERM: signal.signal(signal.SIGTERM, on_stop),
+            signal.SIGINT: signal.signal(signal.SIGINT, on_stop),
+            signal.SIGHUP: signal.signal(signal.SIGHUP, on_hup),
+        }
+
+        def restore() -> None:
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
+
+        return restore
+
+    def _put(self, item: Any) -> bool:
+        try:
+            self.queue.put_nowait(item)
+        except queue.Full:
+            self.stats.queue_dropped += 1
+            if self.stats.queue_dropped == 1 or self.stats.queue_dropped % 1000 == 0:
+                log.warning("event queue full: %d items dropped", self.stats.queue_dropped)
+            return False
+        return True
+
+    def _on_mqtt_message(self, topic: str, payload: bytes) -> None:
+        if topic == self.topics.initialpose:
+            self._put(_InitialPoseMsg(payload))
+
+    # -- start-up ----------------------------------------------------------------------------
+
+    def _start(self) -> None:
+        cfg = self.cfg
+        self.offset_s = self._wall() - self._clock()
+        radio_map = load_map(cfg)  # errors end the start-up: nothing to localise against
+        self.map_hash = map_hash(radio_map)
+        log.info(
+            "radio map %s: %d landmarks, %d APs, hash %s",
+            cfg.map.file or cfg.map.mongo_uri,
+            radio_map.n_landmarks,
+            radio_map.n_aps,
+            self.map_hash,
+        )
+        self.localizer = Localizer(
+            radio_map,
+            cfg.robot.geometry,
+            n_particles=cfg.filter.particles,
+            seed=cfg.filter.seed,
+            filter_options=cfg.filter.filter_options(),
+            max_scan_age_ms=cfg.wifi.max_scan_age_ms or None,
+            publish=cfg.filter.publish,
+        )
+        self._restore_pose()
+        if cfg.record.file:
+            self.recorder = RotatingRecorder(
+                cfg.record.file,
+                cfg.robot.geometry,
+                self._record_meta(),
+                max_bytes=cfg.record.max_bytes,
+                keep=cfg.record.keep,
+                created=lambda: datetime.datetime.fromtimestamp(
+                    self._wall(), datetime.UTC
+                ).isoformat(timespec="seconds"),
+            )
+        self._start_mqtt()
+        self.reader = SerialReader(
+            cfg.serial.port,
+            queue=self.queue,
+            baudrate=cfg.serial.baud,
+            silence_timeout_s=cfg.serial.silence_timeout_s,
+        )
+        self.reader.start()
+        if cfg.wifi.iface:
+            self.scan_thread = _ScanThread(cfg, self._put, self.stats)
+            self.scan_thread.start()
+
+    def _record_meta(self) -> dict[str, Any]:
+        cfg = self.cfg
+        return {
+            "writer": f"haskond run {__version__}",
+            "robot_id": cfg.robot.id,
+            "clock": "monotonic",
+            "wall_minus_monotonic_s": self.offset_s,
+            "serial": cfg.serial.port,
+            "iface": cfg.wifi.iface,
+            "map_hash": self.map_hash,
+            "particles": cfg.filter.particles,
+            "seed": cfg.filter.seed,
+            "filter_options": {k: v for k, v in cfg.filter.filter_options().items()},
+            "publish": cfg.filter.publish,
+            "max_scan_age_ms": cfg.wifi.max_scan_age_ms or None,
+            "started_from": self.started_from,
+        }
+
+    def _restore_pose(self) -> None:
+        assert self.localizer is not None
+        saved = read_saved(Path(self.cfg.state.dir) / STATE_FILE)
+        initial, why = restart_belief(
+            saved,
+            robot=self.cfg.robot.id,
+            map_hash=self.map_hash,
+            now_wall_s=self._wall(),
+            max_age_s=self.cfg.state.max_age_s,
+        )
+        if initial is None:
+            log.info("starting with global localisation (%s)", why)
+            self.started_from = f"global ({why})"
+            return
+        self.localizer.set_pose(initial.x, initial.y, initial.theta, initial.cov)
+        self.started_from = f"saved pose ({why})"
+        log.info(
+            "starting around the saved pose (%.2f, %.2f, %.2f) (%s)",
+            initial.x,
+            initial.y,
+            initial.theta,
+            why,
+        )
+
+    def _start_mqtt(self) -> None:
+        mq = self.cfg.mqtt
+        password = read_secret(mq.password_file) if mq.password_file else None
+        will = Will(
+            self.topics.status,
+            dumps(status_offline(robot=self.cfg.robot.id, reason="connection lost")),
+        )
+        self.link = MqttLink(
+            mq.endpoint,
+            client_id=mq.client_id or f"haskond-{self.cfg.robot.id}",
+            keepalive_s=mq.keepalive_s,
+            password=password,
+            ca_file=mq.ca_file,
+            cert_file=mq.cert_file,
+            key_file=mq.key_file,
+            tls_insecure=mq.tls_insecure,
+            reconnect_min_s=mq.reconnect_min_s,
+            reconnect_max_s=mq.reconnect_max_s,
+            will=will,
+            subscriptions=((self.topics.initialpose, 1),),
+            on_message=self._on_mqtt_message,
+        ).start()
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Start everything, loop until SIGTERM/SIGINT (or :meth:`request_stop`), stop.
+
+        Returns 0 after a clean stop; raises HaskondError/OSError when start-up fails
+        (the map cannot be loaded, the record file cannot be opened, bad TLS files).
+        """
+        restore = self._install_signals()
+        try:
+            try:
+                self._start()
+            except BaseException:
+                self._shutdown(publish=False)
+                raise
+            self.notifier.ready(self._status_line())
+            log.info(
+                "haskond running: robot %s, serial %s, wifi %s, MQTT %s:%d",
+                self.cfg.robot.id,
+                self.cfg.serial.port,
+                self.cfg.wifi.iface or "off",
+                self.cfg.mqtt.endpoint.host,
+                self.cfg.mqtt.endpoint.port,
+            )
+            self._loop()
+            self.notifier.stopping()
+            self._shutdown(publish=True)
+        finally:
+            restore()
+        return 0
+
+    def _loop(self) -> None:
+        q = self.queue
+        next_tick = 0.0
+        while not self._stop.is_set():
+            try:
+                item = q.get(timeout=TICK_S)
+            except queue.Empty:
+                item = None
+            if item is not None:
+                self._consume(item)
+            now = self._clock()
+            if now >= next_tick:
+                next_tick = now + TICK_S
+                self._tick(now)
+
+    def _consume(self, item: Any) -> None:
+        loc = self.localizer
+        assert loc is not None
+        if isinstance(item, _InitialPoseMsg):
+            self._apply_initial_pose(item.payload)
+            return
+        event: Event = item
+        if self.recorder is not None:
+            try:
+                event = self.recorder.write(event)
+            except OSError as err:
+                log.error("recording stopped: %s", err)
+                self.recorder.close()
+                self.recorder = None
+        self.stats.events += 1
+        records = loc.handle(event)
+        if isinstance(event, DskBytes):
+            self._last_odom_t = event.t_s
+        for rec in records:
+            if rec.matched_aps > 0:
+                self._last_scan_t = rec.t_s
+            self._on_record(rec)
+        if isinstance(event, IwText) and not records:
+            pass  # failed, empty or unknown-AP scans: counted by the core
+
+    def _health(self, now: float) -> Health:
+        loc = self.localizer
+        assert loc is not None
+        st = loc.stats
+        dsk = st["dsk"]
+        link_dropped = self.reader.stats.dropped_chunks if self.reader is not None else 0
+        return Health(
+            localization=self._localization,
+            scan_age_s=None if self._last_scan_t is None else now - self._last_scan_t,
+            odom_age_s=None if self._last_odom_t is None else now - self._last_odom_t,
+            dropped_frames=int(dsk["frames_missed"]) + int(dsk["bad_checksum"]) + link_dropped,
+            failed_scans=int(st["core"]["scan_failures"]),
+        )
+
+    def _on_record(self, rec: PoseRecord) -> None:
+        self.stats.poses += 1
+        pose = rec.pose
+        if pose.converged:
+            self._ever_converged = True
+            self._localization = "converged"
+            self._last_converged = rec
+        else:
+            self._localization = "lost" if self._ever_converged else "global"
+        if rec.t_s - self._last_pub_t < 1.0 / self.cfg.mqtt.pose_rate_hz:
+            self.stats.rate_limited += 1
+            return
+        self._last_pub_t = rec.t_s
+        self._seq += 1
+        msg = pose_message(
+            pose,
+            robot=self.cfg.robot.id,
+            stamp=rec.t_s + self.offset_s,
+            health=self._health(self._clock()),
+            seq=self._seq,
+            matched_aps=rec.matched_aps,
+        )
+        payload = dumps(msg)
+        assert self.link is not None
+        if self.link.publish(self.topics.pose, payload, qos=self.cfg.mqtt.qos):
+            self.stats.published += 1
+            self._published_times.append(self._clock())
+            self._pending_pose = None
+        else:
+            if self._pending_pose is not None:
+                self.stats.offline_replaced += 1
+            self._pending_pose = payload  # the newest pose wins
+
+    def _apply_initial_pose(self, payload: bytes) -> None:
+        loc = self.localizer
+        assert loc is not None
+        try:
+            p: InitialPose = parse_initial_pose(payload, loc.map.bounds)
+        except MessageError as err:
+            self.stats.initialposes_rejected += 1
+            log.warning("initial pose rejected: %s", err)
+            return
+        loc.set_pose(p.x, p.y, p.theta, p.cov)
+        self.stats.initialposes += 1
+        self._ever_converged = False
+        self._localization = "global"
+        log.warning("initial pose set: (%.2f, %.2f, %.2f)", p.x, p.y, p.theta)
+
+    # -- housekeeping -----------------------------------------------------------------------
+
+    def _tick(self, now: float) -> None:
+        if self._watchdog_s is not None and now >= self._next_watchdog:
+            self._next_watchdog = now + self._watchdog_s
+            if self.notifier.watchdog():
+                self.stats.watchdog_pings += 1
+        if self._reload.is_set():
+            self._reload.clear()
+            self._do_reload()
+        elif self._map_retry_at is not None and now >= self._map_retry_at:
+            self._reload_map(retry=True)
+        link = self.link
+        assert link is not None
+        if link.service() or (link.connected and now >= self._next_status):
+            self._publish_status(now)
+        if self._pending_pose is not None and link.connected:
+            if link.publish(self.topics.pose, self._pending_pose, qos=self.cfg.mqtt.qos):
+                self.stats.published += 1
+                self._published_times.append(now)
+            self._pending_pose = None
+        if self.cfg.mqtt.particles and now >= self._next_particles and link.connected:
+            self._next_particles = now + 1.0 / self.cfg.mqtt.particles_rate_hz
+            self._publish_particles(now)
+        if now >= self._next_persist:
+            self._next_persist = now + self.cfg.state.persist_interval_s
+            self._persist()
+        if now >= self._next_status_line:
+            self._next_status_line = now + STATUS_LINE_S
+            self.notifier.status(self._status_line())
+
+    def _inputs(self) -> dict[str, str]:
+        serial_state = "ok" if self.reader is not None and self.reader.connected else "down"
+        wifi = "off" if self.scan_thread is None else self.scan_thread.state
+        return {
+            "serial": serial_state,
+            "wifi": wifi,
+            "map": self.map_state,
+            "mqtt": "ok" if self.link is not None and self.link.connected else "down",
+        }
+
+    def _pose_rate_hz(self, now: float) -> float:
+        window_s = 10.0
+        times = self._published_times
+        while times and times[0] < now - window_s:
+            times.pop(0)
+        return round(len(times) / window_s, 2)
+
+    def _status_extra(self, now: float) -> dict[str, Any]:
+        loc = self.localizer
+        assert loc is not None
+        link = self.reader.snapshot() if self.reader is not None else None
+        mq = self.link.snapshot() if self.link is not None else None
+        return {
+            "version": __version__,
+            "map_hash": self.map_hash,
+            "n_particles": loc.filter.n,
+            "ess": loc.filter.ess,
+            "pose_rate_hz": self._pose_rate_hz(now),
+            "started_from": self.started_from,
+            "counters": {
+                **asdict(self.stats),
+                "serial_reconnects": link.reconnects if link else 0,
+                "serial_disconnects": link.disconnects if link else 0,
+                "mqtt_connects": mq.connects if mq else 0,
+                "scan_errors": dict(loc.core_stats.scan_errors),
+            },
+        }
+
+    def _publish_status(self, now: float) -> None:
+        self._next_status = now + self.cfg.mqtt.status_interval_s
+        msg = status_online(
+            robot=self.cfg.robot.id,
+            stamp=now + self.offset_s,
+            health=self._health(now),
+            inputs=self._inputs(),
+            extra=self._status_extra(now),
+        )
+        assert self.link is not None
+        self.link.publish(self.topics.status, dumps(msg), qos=1, retain=True)
+
+    def _publish_particles(self, now: float) -> None:
+        loc = self.localizer
+        assert loc is not None and self.link is not None
+        msg = particles_message(
+            loc.filter.particles,
+            loc.filter.weights,
+            robot=self.cfg.robot.id,
+            stamp=now + self.offset_s,
+            max_count=self.cfg.mqtt.particles_max,
+        )
+        if self.link.publish(self.topics.particles, dumps(msg), qos=0):
+            self.stats.particles_published += 1
+
+    def _status_line(self) -> str:
+        now = self._clock()
+        h = self._health(now) if self.localizer is not None else None
+        inputs = self._inputs()
+        if h is None:
+            return "starting"
+        scan = "none" if h.scan_age_s is None else f"{h.scan_age_s:.1f} s ago"
+        down = [k for k, v in inputs.items() if v not in ("ok", "off")]
+        return (
+            f"{h.localization}; {self._pose_rate_hz(now):.1f} poses/s; scan {scan}; "
+            f"{h.dropped_frames} dropped frames; {h.failed_scans} failed scans"
+            + (f"; down: {', '.join(down)}" if down else "")
+        )
+
+    def _persist(self) -> None:
+        rec = self._last_converged
+        if rec is None or rec.t_s == self._persisted_t:
+            return
+        state_dir = Path(self.cfg.state.dir)
+        saved = SavedPose(
+            self.cfg.robot.id,
+            self.map_hash,
+            rec.t_s + self.offset_s,
+            rec.pose.x,
+            rec.pose.y,
+            rec.pose.theta,
+            tuple(float(v) for v in rec.pose.cov.reshape(-1)),
+        )
+        try:
+            state_dir.mkdir(parents=True, exist_ok=True)
+            write_atomic(state_dir / STATE_FILE, encode_saved(saved))
+        except OSError as err:
+            self.stats.persist_failures += 1
+            if self.stats.persist_failures == 1:
+                log.warning("cannot persist the pose in %s: %s", state_dir, err)
+            return
+        self._persisted_t = rec.t_s
+        self.stats.persisted += 1
+
+    # -- reload -----------------------------------------------------------------------------
+
+    def _do_reload(self) -> None:
+        self.stats.reload_requests += 1
+        self.notifier.reloading()
+        log.warning("SIGHUP: reloading")
+        if self._config_path is not None:
+            try:
+                text = Path(self._config_path).read_text(encoding="utf-8")
+                new = parse_config(text, self._env, self._overrides, name=self._config_path)
+            except (OSError, ConfigError) as err:
+                log.error("reload: config not applied: %s", err)
+                new = self.cfg
+            reload, restart = changed_keys(self.cfg, new)
+            if restart:
+                log.warning("reload: these keys need a restart: %s", ", ".join(restart))
+            if reload:
+                log.warning("reload: applying %s", ", ".join(reload))
+            self.cfg = replace(
+                self.cfg,
+                map=new.map,
+                mqtt=replace(
+                    self.cfg.mqtt,
+                    pose_rate_hz=new.mqtt.pose_rate_hz,
+                    status_interval_s=new.mqtt.status_interval_s,
+                    particles=new.mqtt.particles,
+                    particles_rate_hz=new.mqtt.particles_rate_hz,
+                    particles_max=new.mqtt.particles_max,
+                ),
+                state=replace(
+                    self.cfg.state,
+                    persist_interval_s=new.state.persist_interval_s,
+                    max_age_s=new.state.max_age_s,
+                ),
+                log=new.log,
+            )
+            logging.getLogger("haskond").setLevel(new.log.level.upper())
+        self._reload_map(retry=False)
+        self.notifier.ready(self._status_line())
+
+    def _reload_map(self, *, retry: bool) -> None:
+        loc = self.localizer
+        assert loc is not None
+        try:
+            radio_map = load_map(self.cfg)
+        except (HaskondError, RadioMapError, OSError, ImportError) as err:
+            self.stats.map_reload_failures += 1
+            self._map_retry_at = self._clock() + self.cfg.map.reload_retry_s
+            if self.map_state == "ok":
+                log.error(
+                    "map reload failed (keeping the current map, retrying every %g s): %s",
+                    self.cfg.map.reload_retry_s,
+                    err,
+                )
+            self.map_state = "reload_failed"
+            return
+        if self.map_state != "ok":
+            log.warning("map reload works again")
+        self.map_state = "ok"
+        self._map_retry_at = None
+        new_hash = map_hash(radio_map)
+        if new_hash == self.map_hash:
+            log.info("map unchanged (hash %s)", new_hash)
+            return
+        loc.set_map(radio_map)
+        self.map_hash = new_hash
+        self.stats.map_reloads += 1
+        self._last_converged = None  # a pose on the old map must not be saved as on the new
+        log.warning("radio map reloaded: hash %s, pose kept", new_hash)
+
+    # -- shutdown ---------------------------------------------------------------------------
+
+    def _shutdown(self, *, publish: bool) -> None:
+        if self.reader is not None:
+            self.reader.stop(timeout_s=0.5)
+        if self.scan_thread is not None:
+            self.scan_thread.stop(timeout_s=0.3)  # a running iw may outlive us; it is harmless
+        if self.localizer is not None:
+            self._persist()
+        if self.link is not None:
+            final = None
+            if publish:
+                final = (
+                    self.topics.status,
+                    dumps(
+                        status_offline(
+                            robot=self.cfg.robot.id, reason="stopped", stamp=self._wall()
+                        )
+                    ),
+                )
+            self.link.stop(final, timeout_s=0.8)
+        if self.recorder is not None:
+            self.recorder.close()
+        log.info(
+            "haskond stopped: %d events, %d poses, %d published",
+            self.stats.events,
+            self.stats.poses,
+            self.stats.published,
+        )
