@@ -82,8 +82,9 @@ class Mosquitto:
         )
         end = time.monotonic() + timeout_s
         while True:
-            with contextlib.suppress(OSError), socket.create_connection(
-                ("127.0.0.1", self.port), timeout=0.2
+            with (
+                contextlib.suppress(OSError),
+                socket.create_connection(("127.0.0.1", self.port), timeout=0.2),
             ):
                 return self
             if self.proc.poll() is not None or time.monotonic() > end:
@@ -217,7 +218,8 @@ def install_fake_iw(
     workdir = Path(workdir)
     bindir = workdir / "bin"
     bindir.mkdir(parents=True, exist_ok=True)
-    step = max(1, int(round(len(run.truth) / max(1.0, run.truth[-1].t_s - run.truth[0].t_s) / 10)))
+    rate_hz = len(run.truth) / max(1.0, run.truth[-1].t_s - run.truth[0].t_s)
+    step = max(1, round(rate_hz / 10))  # 10 Hz is plenty for a scan's position
     truth = run.truth[::step]
     (workdir / "trajectory.json").write_text(
         json.dumps(
@@ -233,9 +235,7 @@ def install_fake_iw(
         )
     )
     wrapper = bindir / "iw"
-    wrapper.write_text(
-        f"#!/bin/sh\nexec {sys.executable} {FAKE_IW} \"$@\"\n"
-    )
+    wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} {FAKE_IW} "$@"\n')
     wrapper.chmod(0o755)
     return {
         "PATH": f"{bindir}{os.pathsep}{os.environ.get('PATH', '')}",
@@ -271,6 +271,7 @@ def world_map(world: str = "paper", n_aps: int = 5, seed: int = 0):  # type: ign
 
 def truth_at(run: SimRun, t_rel_s: float) -> tuple[float, float]:
     """The true (x, y) at ``t_rel_s`` after the run's start."""
-    k = int(np.clip(round(t_rel_s * len(run.truth) / max(run.truth[-1].t_s, 1e-9)), 0, len(run.truth) - 1))
+    n = len(run.truth)
+    k = int(np.clip(round(t_rel_s * (n - 1) / max(run.truth[-1].t_s, 1e-9)), 0, n - 1))
     p = run.truth[k]
     return p.x, p.y

@@ -20,7 +20,7 @@ import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from bench.livesim import Mosquitto, mosquitto_path  # noqa: E402
+from bench.livesim import Mosquitto, mosquitto_path
 
 DEADLINE_S = 20.0
 
