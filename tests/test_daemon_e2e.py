@@ -1,0 +1,339 @@
+"""End to end: the real ``haskond run`` process among real parts.
+
+A DSK simulator writes frames in real time on a pty (reached through a symlink, as a udev
+path), a fake ``iw`` on PATH prints scans of the same simulated floor at the robot's true
+position, a real Mosquitto runs on a free loopback port, and the test binds NOTIFY_SOCKET.
+One daemon run goes through: READY then WATCHDOG, poses converging near the truth (JSON
+Schema checked), a broker restart, a serial unplug/replug, a map missing at reload and
+coming back, a SIGHUP that swaps in a changed map keeping the pose, SIGTERM (offline,
+exit 0). Then its recorded log replays to the published poses bit for bit, and a second
+daemon starts from the persisted pose.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pytest
+from realparts_mqtt import Subscriber, mosquitto  # noqa: F401 - fixture
+
+from bench.livesim import (
+    Mosquitto,
+    PtyDsk,
+    install_fake_iw,
+    set_iw_failure,
+    simulate_laps,
+    truth_at,
+    world_map,
+)
+from haskond.core import Localizer
+from haskond.radiomap import RadioMap
+from haskond.sessionlog import read_session
+
+ROOT = Path(__file__).resolve().parent.parent
+SCHEMAS = ROOT / "docs" / "schemas"
+HASKOND = [sys.executable, "-m", "haskond"]
+CONVERGED_ERROR_M = 1.0  # the paper world's landmarks are 1.2 m apart; see docs/daemon.md
+pytestmark = pytest.mark.timeout(150)
+
+
+class NotifySocket:
+    """An AF_UNIX datagram socket as systemd's NOTIFY_SOCKET; keeps every datagram."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.settimeout(0.2)
+        self.messages: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            self.messages.append(data.decode())
+
+    def fields(self) -> list[str]:
+        return [f for m in list(self.messages) for f in m.split("\n")]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self.sock.close()
+
+
+def schema(name: str) -> dict[str, Any]:
+    return json.loads((SCHEMAS / name).read_text())
+
+
+def write_config(work: Path, dsk_link: Path, map_path: Path, **extra: str) -> Path:
+    path = work / "haskond.toml"
+    path.write_text(
+        f"""
+[robot]
+id = "e2e"
+
+[serial]
+port = "{dsk_link}"
+silence_timeout_s = 1.0
+
+[wifi]
+iface = "wlan0"
+scan_interval_s = 0.5
+
+[map]
+file = "{map_path}"
+reload_retry_s = 0.3
+
+[filter]
+particles = 1000
+seed = 7
+
+[mqtt]
+status_interval_s = 0.3
+reconnect_min_s = 0.1
+reconnect_max_s = 0.5
+particles = true
+particles_rate_hz = 2.0
+particles_max = 100
+
+[state]
+dir = "{work / "state"}"
+persist_interval_s = 0.5
+"""
+    )
+    return path
+
+
+class Harness:
+    def __init__(self, work: Path, broker: Mosquitto) -> None:
+        self.work = work
+        self.broker = broker
+        self.run = simulate_laps(300.0)
+        self.dsk = PtyDsk(work / "dsk", self.run)
+        self.t0 = time.monotonic()
+        self.offset_s = time.time() - time.monotonic()
+        self.iw_dir = work / "iw"
+        self.env = dict(os.environ, **install_fake_iw(self.iw_dir, self.run, self.t0))
+        self.map_path = work / "map.json"
+        world_map().save(self.map_path)
+        self.config = write_config(work, work / "dsk", self.map_path)
+        self.dsk.start(self.t0)
+        self.sub = Subscriber(broker.port, ["rfkon/e2e/#"])
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def start_daemon(self, notify: NotifySocket, *extra: str) -> subprocess.Popen[bytes]:
+        env = dict(self.env, NOTIFY_SOCKET=str(notify.path), WATCHDOG_USEC="400000")
+        with open(self.work / f"daemon{len(self.procs)}.log", "wb") as err:
+            proc = subprocess.Popen(
+                [*HASKOND, "run", "--config", str(self.config), "--mqtt", self.broker.url]
+                + list(extra),
+                env=env,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=err,
+            )
+        self.procs.append(proc)
+        return proc
+
+    def error_m(self, msg: dict[str, Any]) -> float:
+        tx, ty = truth_at(self.run, msg["stamp"] - self.offset_s - self.t0)
+        return math.hypot(msg["x"] - tx, msg["y"] - ty)
+
+    def poses(self) -> list[dict[str, Any]]:
+        return self.sub.json_of("/pose")
+
+    def statuses(self) -> list[dict[str, Any]]:
+        return self.sub.json_of("/status")
+
+    def wait_status(self, pred: Any, what: str, after: int = 0) -> dict[str, Any]:
+        def find() -> dict[str, Any] | None:
+            for s in self.statuses()[after:]:
+                if s["state"] == "online" and pred(s):
+                    return s
+            return None
+
+        got: dict[str, Any] = self.sub.wait_for(find, what)
+        return got
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        self.sub.close()
+        self.dsk.stop()
+
+
+def replay_records(record: Path, radio_map: RadioMap) -> dict[float, dict[str, Any]]:
+    """The recorded log through a fresh core with the options in its header: stamp -> pose."""
+    with record.open(encoding="utf-8") as f:
+        session = read_session(f)
+        meta = session.header.meta
+        loc = Localizer(
+            radio_map,
+            session.header.robot,
+            n_particles=meta["particles"],
+            seed=meta["seed"],
+            filter_options=meta["filter_options"],
+            max_scan_age_ms=meta["max_scan_age_ms"],
+            publish=meta["publish"],
+        )
+        offset = meta["wall_minus_monotonic_s"]
+        return {r.t_s + offset: r.pose.to_dict() for r in loc.run(session)}
+
+
+def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  # noqa: F811
+    pose_schema, status_schema = schema("pose.schema.json"), schema("status.schema.json")
+    particles_schema = schema("particles.schema.json")
+    h = Harness(tmp_path, mosquitto)
+    notify = NotifySocket(tmp_path / "notify.sock")
+    record = tmp_path / "run1.jsonl"
+    try:
+        proc = h.start_daemon(notify, "--record", str(record))
+
+        # READY, then WATCHDOG from the running loop
+        h.sub.wait_for(lambda: "READY=1" in notify.fields(), "READY=1")
+        h.sub.wait_for(
+            lambda: "WATCHDOG=1" in notify.fields()[notify.fields().index("READY=1") :],
+            "WATCHDOG=1 after READY=1",
+        )
+        assert any(f.startswith("STATUS=") for f in notify.fields())
+
+        # poses arrive and converge near the truth
+        def converged_near() -> list[dict[str, Any]]:
+            return [
+                m for m in h.poses() if m["converged"] and h.error_m(m) < CONVERGED_ERROR_M
+            ][-3:]
+
+        h.sub.wait_for(lambda: len(converged_near()) >= 3, "3 converged poses near the truth", 40)
+        for m in h.poses():
+            jsonschema.validate(m, pose_schema)
+        for s in h.statuses():
+            jsonschema.validate(s, status_schema)
+        clouds = h.sub.wait_for(lambda: h.sub.json_of("/particles"), "a particle cloud")
+        jsonschema.validate(clouds[-1], particles_schema)
+        assert 0 < len(clouds[-1]["x"]) <= 100
+
+        # broker restart: the daemon keeps localising, reconnects, republishes status
+        seq_before = h.poses()[-1]["seq"]
+        mosquitto.stop()
+        time.sleep(1.5)
+        n_status = len(h.statuses())
+        mosquitto.start()
+        h.sub.wait_for(
+            lambda: any(m["seq"] > seq_before + 1 for m in h.poses()), "poses after the restart"
+        )
+        back = h.wait_status(lambda s: s["counters"]["mqtt_connects"] >= 2, "status", n_status)
+        jsonschema.validate(back, status_schema)
+
+        # serial unplugged, then replugged: a state, shown in status, recovered by itself
+        n_status = len(h.statuses())
+        h.dsk.unplug()
+        h.wait_status(lambda s: s["inputs"]["serial"] == "down", "serial down", n_status)
+        time.sleep(0.5)
+        h.dsk.replug()
+        n_status = len(h.statuses())
+        h.wait_status(
+            lambda s: s["inputs"]["serial"] == "ok" and s["counters"]["serial_reconnects"] >= 1,
+            "serial back",
+            n_status,
+        )
+        n_pose = len(h.poses())
+        h.sub.wait_for(
+            lambda: any(m["odom_age_s"] < 0.5 for m in h.poses()[n_pose:]), "odometry again"
+        )
+
+        # iw failing is a state too
+        n_status = len(h.statuses())
+        set_iw_failure(h.iw_dir, 237, "command failed: Network is down (-100)\n")
+        h.wait_status(lambda s: s["inputs"]["wifi"] == "InterfaceDown", "wifi down", n_status)
+        set_iw_failure(h.iw_dir, None)
+        n_status = len(h.statuses())
+        h.wait_status(lambda s: s["inputs"]["wifi"] == "ok", "wifi back", n_status)
+
+        # map missing at reload: kept, shown, recovers when the file is back
+        hidden = tmp_path / "map.hidden"
+        h.map_path.rename(hidden)
+        n_status = len(h.statuses())
+        proc.send_signal(signal.SIGHUP)
+        h.wait_status(lambda s: s["inputs"]["map"] == "reload_failed", "map failed", n_status)
+        hidden.rename(h.map_path)
+        n_status = len(h.statuses())
+        h.wait_status(lambda s: s["inputs"]["map"] == "ok", "map back", n_status)
+        assert h.statuses()[-1]["counters"]["map_reloads"] == 0  # same content: no swap
+
+        # SIGHUP with a changed map: swapped in, the pose kept
+        old_hash = h.statuses()[-1]["map_hash"]
+        doc = json.loads(h.map_path.read_text())
+        changed = RadioMap.from_dict(doc)
+        rss = np.array(changed.rss)
+        rss[:, 0] += 0.5  # one AP re-surveyed half a dB stronger
+        RadioMap(changed.positions, list(changed.bssids), rss, changed.std).save(h.map_path)
+        stamp_swap = time.time()
+        n_status = len(h.statuses())
+        proc.send_signal(signal.SIGHUP)
+        swapped = h.wait_status(lambda s: s["counters"]["map_reloads"] == 1, "swap", n_status)
+        assert swapped["map_hash"] != old_hash
+        assert sum(1 for f in notify.fields() if f == "READY=1") >= 3  # after each reload
+        n_pose = len(h.poses())
+        after = h.sub.wait_for(lambda: h.poses()[n_pose:], "a pose after the swap")[0]
+        assert after["converged"] and h.error_m(after) < CONVERGED_ERROR_M + 0.5
+
+        # SIGTERM: offline published, exit 0
+        h.sub.wait_for(lambda: (tmp_path / "state" / "pose.json").exists(), "state file")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        assert "STOPPING=1" in notify.fields()
+        last = h.sub.wait_for(
+            lambda: h.statuses()[-1]["state"] == "offline" and h.statuses()[-1], "offline"
+        )
+        assert last["reason"] == "stopped"
+        jsonschema.validate(last, status_schema)
+
+        # the recorded log replays to the published poses, bit for bit (before the swap)
+        published = [m for m in h.poses() if m["stamp"] < stamp_swap - 1.0]
+        assert len(published) >= 10
+        replayed = replay_records(record, world_map())
+        for m in published:
+            r = replayed[m["stamp"]]
+            got = {k: m[k] for k in ("x", "y", "theta", "cov", "converged", "ess", "n_particles")}
+            assert got == {k: r[k] for k in got}, f"pose seq {m['seq']} differs from the replay"
+
+        # a restarted daemon starts around the persisted pose
+        saved = json.loads((tmp_path / "state" / "pose.json").read_text())
+        n_pose, n_status = len(h.poses()), len(h.statuses())
+        proc2 = h.start_daemon(notify)
+        first = h.sub.wait_for(lambda: h.poses()[n_pose:], "a pose from the restarted daemon")[0]
+        status2 = h.wait_status(lambda s: True, "status of the restarted daemon", n_status)
+        assert status2["started_from"].startswith("saved pose"), status2["started_from"]
+        cov = first["cov"]
+        assert cov[0] + cov[4] < 2.0, cov  # local, not uniform over 10 x 10 m (about 16 m²)
+        assert math.hypot(first["x"] - saved["x"], first["y"] - saved["y"]) < 2.0
+        assert h.error_m(first) < 2.0
+        proc2.send_signal(signal.SIGTERM)
+        assert proc2.wait(timeout=10) == 0
+    finally:
+        h.close()
+        notify.close()
+        shutil.rmtree(tmp_path / "broker", ignore_errors=True)
