@@ -145,9 +145,9 @@ class Harness:
     def start_daemon(self, notify: NotifySocket, *extra: str) -> subprocess.Popen[bytes]:
         env = dict(self.env, NOTIFY_SOCKET=str(notify.path), WATCHDOG_USEC="400000")
         with open(self.work / f"daemon{len(self.procs)}.log", "wb") as err:
+            argv = [*HASKOND, "run", "--config", str(self.config), "--mqtt", self.broker.url]
             proc = subprocess.Popen(
-                [*HASKOND, "run", "--config", str(self.config), "--mqtt", self.broker.url]
-                + list(extra),
+                [*argv, *extra],
                 env=env,
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
@@ -222,9 +222,9 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
 
         # poses arrive and converge near the truth
         def converged_near() -> list[dict[str, Any]]:
-            return [
-                m for m in h.poses() if m["converged"] and h.error_m(m) < CONVERGED_ERROR_M
-            ][-3:]
+            return [m for m in h.poses() if m["converged"] and h.error_m(m) < CONVERGED_ERROR_M][
+                -3:
+            ]
 
         h.sub.wait_for(lambda: len(converged_near()) >= 3, "3 converged poses near the truth", 40)
         for m in h.poses():
