@@ -19,6 +19,7 @@ import contextlib
 import json
 import math
 import os
+import pwd
 import shutil
 import socket
 import subprocess
@@ -63,8 +64,10 @@ class Mosquitto:
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.port = port or free_port()
         self.conf = self.workdir / "mosquitto.conf"
+        # As root, mosquitto would switch to the "mosquitto" user, who cannot read our files.
+        user = f"user {pwd.getpwuid(os.geteuid()).pw_name}\n" if os.geteuid() == 0 else ""
         self.conf.write_text(
-            f"listener {self.port} 127.0.0.1\nallow_anonymous true\npersistence false\n"
+            f"listener {self.port} 127.0.0.1\nallow_anonymous true\npersistence false\n{user}"
             f"log_dest file {self.workdir / 'mosquitto.log'}\n{extra_conf}"
         )
         self.proc: subprocess.Popen[bytes] | None = None

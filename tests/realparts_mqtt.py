@@ -41,6 +41,19 @@ def mosquitto(tmp_path: Path) -> Iterator[Mosquitto]:
         broker.stop()
 
 
+def wait_for(pred: Callable[[], Any], what: str, timeout_s: float = DEADLINE_S) -> Any:
+    """Poll ``pred`` until it returns something truthy and return that; fail naming ``what``
+    after ``timeout_s`` (a safety net: tests wait on behaviour, not on time)."""
+    end = time.monotonic() + timeout_s
+    while True:
+        got = pred()
+        if got:
+            return got
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
 class Subscriber:
     """A paho client that subscribes (again after every reconnect) and keeps every message.
 
@@ -76,15 +89,8 @@ class Subscriber:
             return [json.loads(p) for _, t, p, _ in self.messages if t.endswith(suffix)]
 
     def wait_for(self, pred: Callable[[], Any], what: str, timeout_s: float = DEADLINE_S) -> Any:
-        """Poll ``pred`` until it returns something truthy; fail naming ``what``."""
-        end = time.monotonic() + timeout_s
-        while True:
-            got = pred()
-            if got:
-                return got
-            if time.monotonic() > end:
-                raise AssertionError(f"timed out waiting for {what}")
-            time.sleep(0.02)
+        """:func:`wait_for` (a method for convenience)."""
+        return wait_for(pred, what, timeout_s)
 
     def close(self) -> None:
         self.client.disconnect()

@@ -1,0 +1,224 @@
+"""haskond.mqtt against a real Mosquitto: publish, last will, broker down at start, auth, TLS."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from realparts_mqtt import Subscriber, mosquitto, wait_for  # noqa: F401 - fixture
+
+from bench.livesim import Mosquitto, free_port, mosquitto_path
+from haskond.config import MqttEndpoint, parse_mqtt_url
+from haskond.errors import ConfigError
+from haskond.mqtt import MqttLink, Topics, Will, read_secret
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.timeout(60)
+
+
+def link(port: int, **kw: object) -> MqttLink:
+    return MqttLink(
+        MqttEndpoint(False, "127.0.0.1", port),
+        client_id=str(kw.pop("client_id", "t")),
+        reconnect_min_s=0.1,
+        reconnect_max_s=0.5,
+        **kw,  # type: ignore[arg-type]
+    )
+
+
+def test_topics() -> None:
+    t = Topics.of("r1")
+    assert (t.pose, t.status, t.particles, t.initialpose) == (
+        "rfkon/r1/pose",
+        "rfkon/r1/status",
+        "rfkon/r1/particles",
+        "rfkon/r1/initialpose",
+    )
+
+
+def test_publish_and_receive(mosquitto: Mosquitto) -> None:  # noqa: F811
+    sub = Subscriber(mosquitto.port, ["rfkon/#"])
+    got: list[tuple[str, bytes]] = []
+    a = link(
+        mosquitto.port,
+        subscriptions=(("rfkon/r1/initialpose", 1),),
+        on_message=lambda t, p: got.append((t, p)),
+    )
+    a.start()
+    try:
+        assert a.wait_connected(10)
+        assert sub.wait_for(lambda: sub.connects, "subscriber")
+        assert sub.wait_for(a.service, "the first service() after connect")
+        assert not a.service()  # once per connect
+        assert a.publish("rfkon/r1/pose", '{"x":1}', qos=1)
+        sub.wait_for(lambda: sub.json_of("/pose"), "the pose")
+        assert sub.json_of("/pose") == [{"x": 1}]
+        sub.client.publish("rfkon/r1/initialpose", b'{"x":2}', qos=1)
+        sub.wait_for(lambda: got, "the initial pose handed off")
+        assert got == [("rfkon/r1/initialpose", b'{"x":2}')]
+    finally:
+        assert a.stop(("rfkon/r1/status", '{"state":"offline"}'))  # acked by the broker
+        sub.close()
+    late = Subscriber(mosquitto.port, ["rfkon/r1/status"])
+    try:
+        msgs = late.wait_for(lambda: late.messages, "the retained offline status")
+        assert msgs[0][3] is True and json.loads(msgs[0][2]) == {"state": "offline"}
+    finally:
+        late.close()
+
+
+def test_last_will_on_a_crash(mosquitto: Mosquitto, tmp_path: Path) -> None:  # noqa: F811
+    script = textwrap.dedent(
+        f"""
+        import os, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        from haskond.config import MqttEndpoint
+        from haskond.mqtt import MqttLink, Will
+        will = Will("rfkon/c/status", '{{"state":"offline","reason":"connection lost"}}')
+        a = MqttLink(MqttEndpoint(False, "127.0.0.1", {mosquitto.port}), client_id="crash",
+                     will=will)
+        a.start()
+        assert a.wait_connected(10)
+        a.publish("rfkon/c/status", '{{"state":"online"}}', qos=1, retain=True)
+        import time; time.sleep(0.3)
+        os._exit(0)  # no DISCONNECT: the broker sends the will
+        """
+    )
+    sub = Subscriber(mosquitto.port, ["rfkon/c/status"])
+    try:
+        subprocess.run([sys.executable, "-c", script], check=True, timeout=30)
+        states = sub.wait_for(
+            lambda: (
+                [m["state"] for m in sub.json_of("/status")][-1:] == ["offline"]
+                and sub.json_of("/status")
+            ),
+            "the will",
+        )
+        assert states[-1]["reason"] == "connection lost"
+    finally:
+        sub.close()
+
+
+def test_broker_down_at_start_then_up(tmp_path: Path) -> None:
+    if mosquitto_path() is None:
+        pytest.skip("mosquitto not installed")
+    port = free_port()
+    a = link(port).start()
+    broker = Mosquitto(tmp_path / "b", port)
+    try:
+        assert not a.connected
+        assert not a.publish("rfkon/r/pose", "{}")  # refused, not queued
+        assert a.stats.not_connected == 1
+        broker.start()
+        assert a.wait_connected(15)
+        assert a.service()  # the owner learns it must publish its status again
+        broker.stop()
+        wait_for(lambda: not a.connected, "disconnect")
+        assert not a.service()
+        broker.start()
+        assert a.wait_connected(15)
+        assert a.service()
+        assert a.stats.connects == 2 and a.stats.disconnects >= 1
+    finally:
+        a.stop()
+        broker.stop()
+
+
+def test_username_password(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    if mosquitto_path() is None or shutil.which("mosquitto_passwd") is None:
+        pytest.skip("mosquitto / mosquitto_passwd not installed")
+    pw = tmp_path / "passwd"
+    subprocess.run(["mosquitto_passwd", "-c", "-b", str(pw), "robot", "s3cret-pw"], check=True)
+    pw.chmod(0o600)
+    broker = Mosquitto(tmp_path / "b", extra_conf="")
+    conf = broker.conf.read_text().replace("allow_anonymous true", "allow_anonymous false")
+    broker.conf.write_text(conf + f"password_file {pw}\n")
+    broker.start()
+    secret = tmp_path / "secret"
+    secret.write_text("s3cret-pw\n")
+    good = bad = None
+    try:
+        with caplog.at_level(logging.DEBUG):
+            good = MqttLink(
+                parse_mqtt_url(f"mqtt://robot@127.0.0.1:{broker.port}"),
+                client_id="good",
+                password=read_secret(str(secret)),
+            ).start()
+            assert good.wait_connected(10)
+            bad = MqttLink(
+                parse_mqtt_url(f"mqtt://robot@127.0.0.1:{broker.port}"),
+                client_id="bad",
+                password="wrong",
+                reconnect_min_s=0.2,
+                reconnect_max_s=0.5,
+            ).start()
+            wait_for(lambda: bad.stats.refused, "refusal")
+            assert not bad.connected
+        assert "s3cret-pw" not in caplog.text
+        assert any("refused" in r.message for r in caplog.records)
+    finally:
+        for c in (good, bad):
+            if c is not None:
+                c.stop()
+        broker.stop()
+    with pytest.raises(ConfigError, match=r"mqtt\.password_file"):
+        read_secret(str(tmp_path / "missing"))
+
+
+def _openssl(*args: str) -> None:
+    subprocess.run(["openssl", *args], check=True, capture_output=True)
+
+
+def test_tls_with_ca_and_client_certificate(tmp_path: Path) -> None:
+    if mosquitto_path() is None or shutil.which("openssl") is None:
+        pytest.skip("mosquitto / openssl not installed")
+    d = tmp_path
+    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=test-ca",
+             "-keyout", str(d / "ca.key"), "-out", str(d / "ca.pem"))  # fmt: skip
+    for name, cn in (("server", "127.0.0.1"), ("client", "robot1")):
+        _openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={cn}",
+                 "-keyout", str(d / f"{name}.key"), "-out", str(d / f"{name}.csr"))  # fmt: skip
+        ext = d / f"{name}.ext"
+        ext.write_text("subjectAltName=IP:127.0.0.1\n" if name == "server" else "")
+        _openssl("x509", "-req", "-in", str(d / f"{name}.csr"), "-CA", str(d / "ca.pem"),
+                 "-CAkey", str(d / "ca.key"), "-CAcreateserial", "-days", "2",
+                 "-extfile", str(ext), "-out", str(d / f"{name}.pem"))  # fmt: skip
+    broker = Mosquitto(d / "b")
+    conf = broker.conf.read_text()
+    broker.conf.write_text(
+        conf
+        + f"cafile {d / 'ca.pem'}\ncertfile {d / 'server.pem'}\nkeyfile {d / 'server.key'}\n"
+        + "require_certificate true\n"
+    )
+    broker.start()
+    ok = MqttLink(
+        parse_mqtt_url(f"mqtts://127.0.0.1:{broker.port}"),
+        client_id="tls",
+        ca_file=str(d / "ca.pem"),
+        cert_file=str(d / "client.pem"),
+        key_file=str(d / "client.key"),
+    ).start()
+    no_cert = MqttLink(
+        parse_mqtt_url(f"mqtts://127.0.0.1:{broker.port}"),
+        client_id="tls2",
+        ca_file=str(d / "ca.pem"),
+        reconnect_min_s=0.2,
+        reconnect_max_s=0.5,
+    ).start()
+    try:
+        assert ok.wait_connected(15)
+        assert ok.publish("rfkon/t/pose", "{}", qos=1)
+        assert not no_cert.wait_connected(1.5)  # the broker demands a client certificate
+    finally:
+        ok.stop()
+        no_cert.stop()
+        broker.stop()
+    with pytest.raises(ConfigError, match="need an mqtts:// URL"):
+        MqttLink(MqttEndpoint(False, "h", 1), client_id="x", ca_file=str(d / "ca.pem"))
+    assert Will("t", "p").qos == 1
