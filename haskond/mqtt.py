@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import ssl
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -30,6 +31,8 @@ from haskond.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
+LOG_DOWN_AFTER_S = 2.0
+"""A broker unreachable this long is logged (once per outage)."""
 MAX_QUEUED = 64
 """paho's cap on QoS > 0 messages in flight or waiting (a slow broker cannot grow memory)."""
 
@@ -116,6 +119,7 @@ class MqttLink:
         self._served = 0  # connects the owner has serviced
         self._refused_logged = False
         self._lost_logged = False
+        self._down_since: float | None = None
         c = paho.Client(
             CallbackAPIVersion.VERSION2,
             client_id=client_id,
@@ -123,7 +127,8 @@ class MqttLink:
             clean_session=True,
         )
         c.enable_logger(logging.getLogger("haskond.mqtt.paho"))
-        logging.getLogger("haskond.mqtt.paho").setLevel(logging.WARNING)
+        # paho logs every failed reconnect at ERROR; this module says it once instead
+        logging.getLogger("haskond.mqtt.paho").setLevel(logging.CRITICAL)
         c.reconnect_delay_set(min_delay=reconnect_min_s, max_delay=reconnect_max_s)  # type: ignore[arg-type]
         c.max_queued_messages_set(MAX_QUEUED)
         c.max_inflight_messages_set(min(20, MAX_QUEUED))
@@ -222,14 +227,19 @@ class MqttLink:
             new = self._generation != self._served
             self._served = self._generation
         if not self.connected:
-            if not self._lost_logged and self.stats.disconnects:
+            now = time.monotonic()
+            if self._down_since is None:
+                self._down_since = now
+            if not self._lost_logged and now - self._down_since >= LOG_DOWN_AFTER_S:
                 self._lost_logged = True
                 log.warning(
-                    "MQTT connection to %s:%d lost; reconnecting with backoff",
+                    "MQTT broker %s:%d %s; reconnecting with backoff",
                     self.endpoint.host,
                     self.endpoint.port,
+                    "connection lost" if self.stats.disconnects else "not reachable (yet)",
                 )
             return False
+        self._down_since = None
         if new:
             if self._lost_logged:
                 log.warning("MQTT connection to %s:%d back", self.endpoint.host, self.endpoint.port)
