@@ -17,6 +17,7 @@ set flags; the loop wakes at least every :data:`TICK_S`.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import datetime
 import hashlib
 import json
@@ -92,6 +93,20 @@ def map_hash(radio_map: RadioMap) -> str:
     """16 hex digits identifying a map's content (the persisted pose is only valid on it)."""
     text = json.dumps(radio_map.to_dict(), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def release_memory() -> bool:
+    """Give freed heap back to the OS (glibc ``malloc_trim``); False where unavailable.
+
+    Building the measurement model allocates and frees tens of MB of temporaries; glibc
+    keeps that heap mapped, so without a trim the daemon's RSS stays ~25 MB above what it
+    uses (measured with bench/live_load.py). Called after start-up and after a map swap.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.malloc_trim(0))
+    except (OSError, AttributeError):
+        return False
 
 
 # --------------------------------------------------------------------------- state file
@@ -427,6 +442,7 @@ class Daemon:
             publish=cfg.filter.publish,
         )
         self._restore_pose()
+        release_memory()
         if cfg.record.file:
             self.recorder = RotatingRecorder(
                 cfg.record.file,
@@ -846,6 +862,8 @@ class Daemon:
             log.info("map unchanged (hash %s)", new_hash)
             return
         loc.set_map(radio_map)
+        del radio_map
+        release_memory()
         self.map_hash = new_hash
         self.stats.map_reloads += 1
         self._last_converged = None  # a pose on the old map must not be saved as on the new
