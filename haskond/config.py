@@ -107,6 +107,7 @@ class MqttConfig:
     client_id: str = ""  # "" -> haskond-<robot id>
     qos: int = 0
     pose_rate_hz: float = 5.0
+    odometry_poses: bool = True
     status_interval_s: float = 5.0
     keepalive_s: int = 30
     username: str = ""
@@ -196,6 +197,7 @@ RELOADABLE = frozenset(
     {
         "map.*",
         "mqtt.pose_rate_hz",
+        "mqtt.odometry_poses",
         "mqtt.status_interval_s",
         "mqtt.particles",
         "mqtt.particles_rate_hz",

@@ -38,7 +38,7 @@ from haskond import __version__
 from haskond.config import Config, changed_keys, parse_config
 from haskond.core import Localizer, PoseRecord
 from haskond.errors import ConfigError, HaskondError, RadioMapError, ScanError
-from haskond.events import DskBytes, Event, IwText
+from haskond.events import DskBytes, Event
 from haskond.messages import (
     Health,
     InitialPose,
@@ -48,6 +48,7 @@ from haskond.messages import (
     decode_saved,
     dumps,
     encode_saved,
+    extrapolate,
     parse_initial_pose,
     particles_message,
     pose_message,
@@ -57,6 +58,7 @@ from haskond.messages import (
 )
 from haskond.mqtt import MqttLink, Topics, Will, read_secret
 from haskond.odometry import RobotGeometry
+from haskond.pose import Pose
 from haskond.radiomap import RadioMap
 from haskond.serialio import SerialReader
 from haskond.service import Notifier
@@ -234,6 +236,7 @@ class DaemonStats:
     poses: int = 0  # records the core produced
     published: int = 0  # pose messages published
     rate_limited: int = 0  # records not published: within 1/pose_rate_hz of the last one
+    odometry_poses: int = 0  # extrapolated poses published between filter poses
     offline_replaced: int = 0  # pose messages replaced while the broker was unreachable
     initialposes: int = 0
     initialposes_rejected: int = 0
@@ -359,7 +362,9 @@ class Daemon:
         self._ever_converged = False
         self._last_odom_t: float | None = None
         self._last_scan_t: float | None = None
-        self._last_pub_t = -math.inf
+        self._last_pub_t = -math.inf  # any pose message
+        self._last_filter_pub_t = -math.inf  # a filter pose (odometry ones fill in between)
+        self._last_record: PoseRecord | None = None
         self._pending_pose: str | None = None
         self._last_converged: PoseRecord | None = None
         self._persisted_t: float | None = None
@@ -599,8 +604,17 @@ class Daemon:
             if rec.matched_aps > 0:
                 self._last_scan_t = rec.t_s
             self._on_record(rec)
-        if isinstance(event, IwText) and not records:
-            pass  # failed, empty or unknown-AP scans: counted by the core
+        if (
+            not records
+            and isinstance(event, DskBytes)
+            and self.cfg.mqtt.odometry_poses
+            and self._last_record is not None
+            and event.t_s - self._last_pub_t >= 1.0 / self.cfg.mqtt.pose_rate_hz
+        ):
+            # between filter poses: the last estimate moved on by the pending odometry
+            pose = extrapolate(self._last_record.pose, loc.pending_motion)
+            self.stats.odometry_poses += 1
+            self._publish_pose(pose, event.t_s, 0, "odometry")
 
     def _health(self, now: float) -> Health:
         loc = self.localizer
@@ -618,6 +632,7 @@ class Daemon:
 
     def _on_record(self, rec: PoseRecord) -> None:
         self.stats.poses += 1
+        self._last_record = rec
         pose = rec.pose
         if pose.converged:
             self._ever_converged = True
@@ -625,18 +640,23 @@ class Daemon:
             self._last_converged = rec
         else:
             self._localization = "lost" if self._ever_converged else "global"
-        if rec.t_s - self._last_pub_t < 1.0 / self.cfg.mqtt.pose_rate_hz:
+        if rec.t_s - self._last_filter_pub_t < 1.0 / self.cfg.mqtt.pose_rate_hz:
             self.stats.rate_limited += 1
             return
-        self._last_pub_t = rec.t_s
+        self._last_filter_pub_t = rec.t_s
+        self._publish_pose(pose, rec.t_s, rec.matched_aps, "filter")
+
+    def _publish_pose(self, pose: Pose, t_s: float, matched_aps: int, source: Any) -> None:
+        self._last_pub_t = t_s
         self._seq += 1
         msg = pose_message(
             pose,
             robot=self.cfg.robot.id,
-            stamp=rec.t_s + self.offset_s,
+            stamp=t_s + self.offset_s,
             health=self._health(self._clock()),
             seq=self._seq,
-            matched_aps=rec.matched_aps,
+            matched_aps=matched_aps,
+            source=source,
         )
         payload = dumps(msg)
         assert self.link is not None
@@ -663,6 +683,17 @@ class Daemon:
         self._ever_converged = False
         self._localization = "global"
         log.warning("initial pose set: (%.2f, %.2f, %.2f)", p.x, p.y, p.theta)
+        self._rebase()
+
+    def _rebase(self) -> None:
+        """After a reset of the filter: its estimate becomes the base of odometry poses
+        (the old one must not be extrapolated) and is published at once."""
+        loc = self.localizer
+        assert loc is not None
+        t_s = self._last_odom_t if self._last_odom_t is not None else self._clock()
+        self._last_record = None
+        self._last_filter_pub_t = -math.inf
+        self._on_record(PoseRecord(t_s, loc.filter.estimate(), 0, 0))
 
     # -- housekeeping -----------------------------------------------------------------------
 
@@ -821,6 +852,7 @@ class Daemon:
                 mqtt=replace(
                     self.cfg.mqtt,
                     pose_rate_hz=new.mqtt.pose_rate_hz,
+                    odometry_poses=new.mqtt.odometry_poses,
                     status_interval_s=new.mqtt.status_interval_s,
                     particles=new.mqtt.particles,
                     particles_rate_hz=new.mqtt.particles_rate_hz,
@@ -867,6 +899,7 @@ class Daemon:
         self.map_hash = new_hash
         self.stats.map_reloads += 1
         self._last_converged = None  # a pose on the old map must not be saved as on the new
+        self._rebase()
         log.warning("radio map reloaded: hash %s, pose kept", new_hash)
 
     # -- shutdown ---------------------------------------------------------------------------

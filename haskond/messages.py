@@ -15,6 +15,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from haskond.odometry import compose
 from haskond.pose import Pose
 
 FRAME_ID = "map"
@@ -53,8 +54,13 @@ def pose_message(
     health: Health,
     seq: int,
     matched_aps: int,
+    source: Literal["filter", "odometry"] = "filter",
 ) -> dict[str, Any]:
-    """The ``rfkon/<robot>/pose`` object (DESIGN.md fields first, then extras)."""
+    """The ``rfkon/<robot>/pose`` object (DESIGN.md fields first, then extras).
+
+    ``source`` "filter": the filter's estimate after a scan update or a prediction;
+    "odometry": that estimate moved on by the odometry since (see :func:`extrapolate`).
+    """
     return {
         "stamp": stamp,
         "robot": robot,
@@ -74,8 +80,26 @@ def pose_message(
         "dropped_frames": health.dropped_frames,
         "failed_scans": health.failed_scans,
         "matched_aps": matched_aps,
+        "source": source,
         "seq": seq,
     }
+
+
+def extrapolate(pose: Pose, motion: tuple[float, float, float]) -> Pose:
+    """``pose`` moved by the robot-frame increment ``motion`` (dx_m, dy_m, dtheta_rad) of
+    the odometry not yet given to the filter. Covariance and health stay the estimate's
+    (the odometry's own growth over a fraction of a second is ignored)."""
+    x, y, th = compose((pose.x, pose.y, pose.theta), motion)
+    return Pose(
+        x,
+        y,
+        math.remainder(th, 2.0 * math.pi),
+        pose.cov,
+        pose.converged,
+        pose.ess,
+        pose.n_particles,
+        pose.cluster_weight,
+    )
 
 
 def status_online(

@@ -298,7 +298,11 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         assert sum(1 for f in notify.fields() if f == "READY=1") >= 3  # after each reload
         n_pose = len(h.poses())
         after = h.sub.wait_for(lambda: h.poses()[n_pose:], "a pose after the swap")[0]
-        assert after["converged"] and h.error_m(after) < CONVERGED_ERROR_M + 0.5
+        assert h.error_m(after) < CONVERGED_ERROR_M + 0.5, after  # kept, not a global restart
+        assert after["cov"][0] + after["cov"][4] < 1.0, after["cov"]
+        h.sub.wait_for(
+            lambda: [m for m in h.poses()[n_pose:] if m["converged"]], "converged on the new map"
+        )
 
         # SIGTERM: offline published, exit 0
         h.sub.wait_for(lambda: (tmp_path / "state" / "pose.json").exists(), "state file")
@@ -312,8 +316,11 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         jsonschema.validate(last, status_schema)
 
         # the recorded log replays to the published poses, bit for bit (before the swap)
-        published = [m for m in h.poses() if m["stamp"] < stamp_swap - 1.0]
+        published = [
+            m for m in h.poses() if m["stamp"] < stamp_swap - 1.0 and m["source"] == "filter"
+        ]
         assert len(published) >= 10
+        assert any(m["source"] == "odometry" for m in h.poses())
         replayed = replay_records(record, world_map())
         for m in published:
             r = replayed[m["stamp"]]
