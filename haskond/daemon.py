@@ -367,7 +367,7 @@ class Daemon:
         self._last_record: PoseRecord | None = None
         self._pending_pose: str | None = None
         self._last_converged: PoseRecord | None = None
-        self._persisted_t: float | None = None
+        self._persisted: PoseRecord | None = None  # the record last written
         self._next_persist = 0.0
         self._next_status = 0.0
         self._next_status_line = 0.0
@@ -505,6 +505,7 @@ class Daemon:
             return
         self.localizer.set_pose(initial.x, initial.y, initial.theta, initial.cov)
         self.started_from = f"saved pose ({why})"
+        self._rebase()  # the first pose message: where the restart starts (sent on connect)
         log.info(
             "starting around the saved pose (%.2f, %.2f, %.2f) (%s)",
             initial.x,
@@ -659,8 +660,8 @@ class Daemon:
             source=source,
         )
         payload = dumps(msg)
-        assert self.link is not None
-        if self.link.publish(self.topics.pose, payload, qos=self.cfg.mqtt.qos):
+        link = self.link  # None while starting: the pose waits for the connection
+        if link is not None and link.publish(self.topics.pose, payload, qos=self.cfg.mqtt.qos):
             self.stats.published += 1
             self._published_times.append(self._clock())
             self._pending_pose = None
@@ -805,7 +806,7 @@ class Daemon:
 
     def _persist(self) -> None:
         rec = self._last_converged
-        if rec is None or rec.t_s == self._persisted_t:
+        if rec is None or rec is self._persisted:
             return
         state_dir = Path(self.cfg.state.dir)
         saved = SavedPose(
@@ -825,7 +826,7 @@ class Daemon:
             if self.stats.persist_failures == 1:
                 log.warning("cannot persist the pose in %s: %s", state_dir, err)
             return
-        self._persisted_t = rec.t_s
+        self._persisted = rec
         self.stats.persisted += 1
 
     # -- reload -----------------------------------------------------------------------------

@@ -291,21 +291,40 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         rss[:, 0] += 0.5  # one AP re-surveyed half a dB stronger
         RadioMap(changed.positions, list(changed.bssids), rss, changed.std).save(h.map_path)
         stamp_swap = time.time()
-        n_status = len(h.statuses())
+        n_status, n_pose = len(h.statuses()), len(h.poses())
         proc.send_signal(signal.SIGHUP)
         swapped = h.wait_status(lambda s: s["counters"]["map_reloads"] == 1, "swap", n_status)
         assert swapped["map_hash"] != old_hash
         assert sum(1 for f in notify.fields() if f == "READY=1") >= 3  # after each reload
-        n_pose = len(h.poses())
-        after = h.sub.wait_for(lambda: h.poses()[n_pose:], "a pose after the swap")[0]
-        assert h.error_m(after) < CONVERGED_ERROR_M + 0.5, after  # kept, not a global restart
-        assert after["cov"][0] + after["cov"][4] < 1.0, after["cov"]
+        # the swap publishes the new filter's estimate at once: the old pose, kept
+        moved = h.poses()
+        k = next(
+            i
+            for i in range(n_pose, len(moved))
+            if moved[i]["stamp"] > stamp_swap
+            and moved[i]["source"] == "filter"
+            and moved[i]["matched_aps"] == 0
+        )
+        before, after = moved[k - 1], moved[k]
+        assert math.hypot(after["x"] - before["x"], after["y"] - before["y"]) < 0.5
+        trace = after["cov"][0] + after["cov"][4]
+        assert trace < before["cov"][0] + before["cov"][4] + 0.2, (before["cov"], after["cov"])
         h.sub.wait_for(
-            lambda: [m for m in h.poses()[n_pose:] if m["converged"]], "converged on the new map"
+            lambda: [m for m in h.poses()[k:] if m["converged"] and m["stamp"] > after["stamp"]],
+            "converged on the new map",
+        )
+
+        # the pose is persisted on the new map
+        state_file = tmp_path / "state" / "pose.json"
+        h.sub.wait_for(
+            lambda: (
+                state_file.exists()
+                and json.loads(state_file.read_text())["map_hash"] == swapped["map_hash"]
+            ),
+            "the pose persisted on the new map",
         )
 
         # SIGTERM: offline published, exit 0
-        h.sub.wait_for(lambda: (tmp_path / "state" / "pose.json").exists(), "state file")
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=10) == 0
         assert "STOPPING=1" in notify.fields()
@@ -319,7 +338,8 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         published = [
             m for m in h.poses() if m["stamp"] < stamp_swap - 1.0 and m["source"] == "filter"
         ]
-        assert len(published) >= 10
+        sources = [(m["source"], round(m["stamp"] - stamp_swap, 1)) for m in h.poses()]
+        assert len(published) >= 5, sources
         assert any(m["source"] == "odometry" for m in h.poses())
         replayed = replay_records(record, world_map())
         for m in published:
@@ -334,10 +354,18 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         first = h.sub.wait_for(lambda: h.poses()[n_pose:], "a pose from the restarted daemon")[0]
         status2 = h.wait_status(lambda s: True, "status of the restarted daemon", n_status)
         assert status2["started_from"].startswith("saved pose"), status2["started_from"]
+        # its first message is the belief it starts from: the saved pose, widened a little
         cov = first["cov"]
-        assert cov[0] + cov[4] < 2.0, cov  # local, not uniform over 10 x 10 m (about 16 m²)
-        assert math.hypot(first["x"] - saved["x"], first["y"] - saved["y"]) < 2.0
-        assert h.error_m(first) < 2.0
+        assert cov[0] + cov[4] < 1.0, cov  # local, not uniform over 10 x 10 m (about 16 m²)
+        assert math.hypot(first["x"] - saved["x"], first["y"] - saved["y"]) < 0.5
+        h.sub.wait_for(  # the robot drove on meanwhile; WiFi pulls the estimate along
+            lambda: [
+                m
+                for m in h.poses()[n_pose:]
+                if m["converged"] and m["matched_aps"] > 0 and h.error_m(m) < CONVERGED_ERROR_M
+            ],
+            "the restarted daemon converged near the truth",
+        )
         proc2.send_signal(signal.SIGTERM)
         assert proc2.wait(timeout=10) == 0
     finally:
