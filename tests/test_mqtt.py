@@ -222,3 +222,40 @@ def test_tls_with_ca_and_client_certificate(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="need an mqtts:// URL"):
         MqttLink(MqttEndpoint(False, "h", 1), client_id="x", ca_file=str(d / "ca.pem"))
     assert Will("t", "p").qos == 1
+
+
+def test_haskond_listen_prints_poses_and_availability(mosquitto: Mosquitto) -> None:  # noqa: F811
+    pub = link(mosquitto.port, client_id="pub").start()
+    assert pub.wait_connected(10)
+    pose = {
+        "stamp": 1797292686.25, "robot": "r9", "frame_id": "map", "x": 1.5, "y": 2.25,
+        "theta": 0.5, "cov": [0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01], "converged": True,
+        "localization": "converged", "ess": 500.0, "scan_age_s": 0.1,
+    }  # fmt: skip
+    out = {}
+    for mode in ("--json", None):
+        argv = [sys.executable, "-m", "haskond", "listen", "--mqtt", mosquitto.url]
+        argv += ["--robot", "r9", "--count", "2"] + ([mode] if mode else [])
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            pub.publish("rfkon/r9/status", '{"state":"online","robot":"r9"}', qos=1, retain=True)
+            # publish until the listener has subscribed and counted two poses
+            wait_for(
+                lambda p=proc: (
+                    pub.publish("rfkon/r9/pose", json.dumps(pose), qos=1) and p.poll() is not None
+                ),
+                "haskond listen to exit after --count poses",
+            )
+            stdout, stderr = proc.communicate(timeout=10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == 0, stderr
+        out[mode] = stdout.splitlines()
+    js = out["--json"]
+    assert json.loads(js[0]) == {"topic": "rfkon/r9/status", "state": "online", "robot": "r9"}
+    assert [json.loads(line) for line in js[1:]] == [pose, pose]
+    human = out[None]
+    assert human[0] == "r9 is online"
+    assert "x=1.50 y=2.25 m theta=0.50 rad sigma=0.14 m converged ess=500" in human[1]
+    pub.stop()
