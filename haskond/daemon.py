@@ -97,6 +97,17 @@ def map_hash(radio_map: RadioMap) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def limit_arenas(n: int = 2) -> bool:
+    """Cap glibc's malloc arenas (``M_ARENA_MAX``) before threads start: each thread that
+    allocates would otherwise get its own arena and the RSS creeps up. False where
+    unavailable."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(-8, n))  # M_ARENA_MAX
+    except (OSError, AttributeError):
+        return False
+
+
 def release_memory() -> bool:
     """Give freed heap back to the OS (glibc ``malloc_trim``); False where unavailable.
 
@@ -317,6 +328,62 @@ class _ScanThread:
             self._stop.wait(next_t - now)
 
 
+class StateWriter:
+    """Writes the persisted pose in its own thread (newest wins), then trims the heap.
+
+    The core loop only hands over a :class:`SavedPose`: an fsync on a slow SD card must not
+    delay the poses.
+    """
+
+    def __init__(self, stats: DaemonStats) -> None:
+        self._stats = stats
+        self._lock = threading.Lock()
+        self._job: tuple[Path, SavedPose] | None = None
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def submit(self, state_dir: Path, saved: SavedPose, *, wait: bool = False) -> None:
+        """Queue ``saved`` for ``state_dir`` (replacing an unwritten one); ``wait``: write now."""
+        if wait:
+            self._write(state_dir, saved)
+            return
+        with self._lock:
+            self._job = (state_dir, saved)
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="state-writer", daemon=True)
+            self._thread.start()
+        self._wake.set()
+
+    def stop(self) -> None:
+        """Stop the thread (an unwritten job is dropped: the caller writes the final one)."""
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(1.0)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait()
+            self._wake.clear()
+            with self._lock:
+                job, self._job = self._job, None
+            if job is not None and not self._stop.is_set():
+                self._write(*job)
+                release_memory()
+
+    def _write(self, state_dir: Path, saved: SavedPose) -> None:
+        try:
+            state_dir.mkdir(parents=True, exist_ok=True)
+            write_atomic(state_dir / STATE_FILE, encode_saved(saved))
+        except OSError as err:
+            self._stats.persist_failures += 1
+            if self._stats.persist_failures == 1:
+                log.warning("cannot persist the pose in %s: %s", state_dir, err)
+            return
+        self._stats.persisted += 1
+
+
 class Daemon:
     """The live daemon for one :class:`~haskond.config.Config`.
 
@@ -367,7 +434,8 @@ class Daemon:
         self._last_record: PoseRecord | None = None
         self._pending_pose: str | None = None
         self._last_converged: PoseRecord | None = None
-        self._persisted: PoseRecord | None = None  # the record last written
+        self._persisted: PoseRecord | None = None  # the record last handed to the writer
+        self.state_writer = StateWriter(self.stats)
         self._next_persist = 0.0
         self._next_status = 0.0
         self._next_status_line = 0.0
@@ -427,6 +495,7 @@ class Daemon:
 
     def _start(self) -> None:
         cfg = self.cfg
+        limit_arenas()
         self.offset_s = self._wall() - self._clock()
         radio_map = load_map(cfg)  # errors end the start-up: nothing to localise against
         self.map_hash = map_hash(radio_map)
@@ -804,11 +873,12 @@ class Daemon:
             + (f"; down: {', '.join(down)}" if down else "")
         )
 
-    def _persist(self) -> None:
+    def _persist(self, *, wait: bool = False) -> None:
+        """Hand the last converged pose to the state writer (the fsync is not the loop's);
+        ``wait``: write it in this thread (at shutdown)."""
         rec = self._last_converged
         if rec is None or rec is self._persisted:
             return
-        state_dir = Path(self.cfg.state.dir)
         saved = SavedPose(
             self.cfg.robot.id,
             self.map_hash,
@@ -818,16 +888,8 @@ class Daemon:
             rec.pose.theta,
             tuple(float(v) for v in rec.pose.cov.reshape(-1)),
         )
-        try:
-            state_dir.mkdir(parents=True, exist_ok=True)
-            write_atomic(state_dir / STATE_FILE, encode_saved(saved))
-        except OSError as err:
-            self.stats.persist_failures += 1
-            if self.stats.persist_failures == 1:
-                log.warning("cannot persist the pose in %s: %s", state_dir, err)
-            return
         self._persisted = rec
-        self.stats.persisted += 1
+        self.state_writer.submit(Path(self.cfg.state.dir), saved, wait=wait)
 
     # -- reload -----------------------------------------------------------------------------
 
@@ -911,7 +973,8 @@ class Daemon:
         if self.scan_thread is not None:
             self.scan_thread.stop(timeout_s=0.3)  # a running iw may outlive us; it is harmless
         if self.localizer is not None:
-            self._persist()
+            self.state_writer.stop()
+            self._persist(wait=True)
         if self.link is not None:
             final = None
             if publish:
