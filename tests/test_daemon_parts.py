@@ -248,3 +248,42 @@ def test_broker_down_at_start_and_initial_pose_over_mqtt(tmp_path: Path) -> None
     assert state is not None and state.robot == "inproc"
     assert math.hypot(state.x - 7.0, state.y - 8.0) < 3.0
     assert os.listdir(tmp_path / "state") == ["pose.json"]
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def test_run_start_up_errors_and_sigint(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    base = [sys.executable, "-m", "haskond", "run", "--state-dir", str(tmp_path / "st")]
+    bad = subprocess.run(
+        [*base, "--map", "m.json", "--robot", "a b"], capture_output=True, text=True, timeout=60
+    )
+    assert bad.returncode == 2 and "robot.id: 'a b' must be" in bad.stderr
+    none = subprocess.run(base, capture_output=True, text=True, timeout=60)
+    assert none.returncode == 2 and "give exactly one radio map source" in none.stderr
+    missing = subprocess.run(
+        [*base, "--map", str(tmp_path / "nope.json"), "--iface", ""],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert missing.returncode == 1 and "nope.json" in missing.stderr
+    # flags alone (no --config), broker unreachable, serial absent: runs; SIGINT ends it, 0
+    map_path = tmp_path / "map.json"
+    world_map().save(map_path)
+    argv = [*base, "--map", str(map_path), "--iface", "", "--serial", str(tmp_path / "nodsk")]
+    argv += ["--mqtt", f"mqtt://127.0.0.1:{free_port()}"]
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        wait_for(lambda: "haskond running" in proc.stderr.readline(), "the daemon to run")
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
