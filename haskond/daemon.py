@@ -360,7 +360,7 @@ class StateWriter:
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
-            self._thread.join(1.0)
+            self._thread.join(0.5)
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -974,6 +974,7 @@ class Daemon:
             self.scan_thread.stop(timeout_s=0.3)  # a running iw may outlive us; it is harmless
         if self.localizer is not None:
             self.state_writer.stop()
+            self._persisted = None  # the writer may have dropped its last job: write it here
             self._persist(wait=True)
         if self.link is not None:
             final = None
