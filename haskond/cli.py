@@ -8,7 +8,6 @@ an exit status.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import logging
 import sys
 from typing import TYPE_CHECKING, Any
@@ -366,6 +365,7 @@ def _format_pose(msg: dict[str, Any]) -> str:
 
 
 def _cmd_listen(args: argparse.Namespace) -> int:
+    import contextlib
     import json
     import queue
     import signal
