@@ -9,7 +9,8 @@ scan of 30 APs (``bench.synthetic.grid_world(21, 30)``: 441 landmarks 0.5 m apar
 * ``cpu_percent``: the daemon's own user + system time (``/proc/PID/stat``; the fake iw
   children are not counted: a real ``iw`` is a C program) over the measured window, in % of
   one core;
-* ``rss_mb``: the daemon's VmRSS at the start and the end of the window;
+* ``rss_mb``: the daemon's VmRSS at the start and the end of the window (``params`` also
+  has it every 5 s, to see whether it is flat);
 * ``latency_ms``: from the fake iw's exit (its last act is to log the monotonic time) to the
   pose of that scan arriving at the subscriber (same machine, same CLOCK_MONOTONIC): p50, p99;
 * ``poses``: pose messages received in the window.
@@ -138,7 +139,10 @@ dir = "{work / "state"}"
                 raise RuntimeError(f"haskond run exited with {proc.returncode}")
             w0, c0, r0 = time.monotonic(), cpu_s(proc.pid), rss_mb(proc.pid)
             n0 = sink.all
-            time.sleep(args.duration)
+            samples = [r0]
+            while time.monotonic() < w0 + args.duration:
+                time.sleep(min(5.0, max(0.0, w0 + args.duration - time.monotonic())))
+                samples.append(rss_mb(proc.pid))
             w1, c1, r1 = time.monotonic(), cpu_s(proc.pid), rss_mb(proc.pid)
             n1 = sink.all
         finally:
@@ -172,6 +176,7 @@ dir = "{work / "state"}"
                 "scan_interval_s": args.scan_interval,
                 "dsk_rate_hz": args.rate_hz,
                 "latency_samples": len(lat_ms),
+                "rss_mb_every_5s": [round(v, 1) for v in samples],
             },
         }
 
