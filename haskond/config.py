@@ -11,6 +11,7 @@ path and what is allowed. Every key has a default except the radio map source
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import tomllib
@@ -20,8 +21,6 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 from haskond.errors import ConfigError
-from haskond.filter import FilterOptions
-from haskond.measurement import MeasurementOptions
 from haskond.odometry import DEFAULT_GEOMETRY, RobotGeometry
 
 ENV_PREFIX = "HASKOND_"
@@ -344,10 +343,14 @@ def _check_range(path: str, value: Any) -> None:
         raise ConfigError(f"{path}: {value!r} is not one of {allowed}")
 
 
-_OPTION_TYPES: dict[str, Any] = {
-    **_hints(FilterOptions),
-    **_hints(MeasurementOptions),
-}
+@functools.cache
+def _option_types() -> dict[str, Any]:
+    """Field -> annotation of FilterOptions and MeasurementOptions. Imported here, not at
+    the top: sensdug uses this module and need not load numpy for it."""
+    from haskond.filter import FilterOptions
+    from haskond.measurement import MeasurementOptions
+
+    return {**_hints(FilterOptions), **_hints(MeasurementOptions)}
 
 
 def _filter_options(table: Any) -> dict[str, Any]:
@@ -356,10 +359,10 @@ def _filter_options(table: Any) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in table.items():
         path = f"filter.options.{key}"
-        tp = _OPTION_TYPES.get(key)
+        tp = _option_types().get(key)
         if tp is None:
             raise ConfigError(
-                f"{path}: unknown option; allowed: {', '.join(sorted(_OPTION_TYPES))}"
+                f"{path}: unknown option; allowed: {', '.join(sorted(_option_types()))}"
             )
         if key == "temper" and value == "auto":
             out[key] = value
@@ -467,13 +470,6 @@ def _check_whole(cfg: Config, name: str) -> None:
         raise ConfigError(f"{name}: mqtt.cert_file and mqtt.key_file go together")
     if cfg.wifi.iface and any(c.isspace() for c in cfg.wifi.iface):
         raise ConfigError(f"{name}: wifi.iface: {cfg.wifi.iface!r} has whitespace")
-    try:
-        FilterOptions(**{k: v for k, v in cfg.filter.options.items() if k in _F_FIELDS})
-    except (TypeError, ValueError) as err:  # pragma: no cover - types are checked above
-        raise ConfigError(f"{name}: filter.options: {err}") from None
-
-
-_F_FIELDS = {f.name for f in fields(FilterOptions)}
 
 
 def changed_keys(old: Config, new: Config) -> tuple[list[str], list[str]]:
