@@ -6,7 +6,9 @@
 #   (and the systemd extra when libsystemd can be found by pkg-config).
 # Re-running is cheap: pip is skipped while pyproject.toml is unchanged.
 
-RFKON_DEB_PACKAGES=(mosquitto libsystemd-dev pkg-config)
+# mosquitto: the tests' MQTT broker; libsystemd-dev + pkg-config + gcc: building systemd-python;
+# openssl: test certificates (MQTT and KONSENS TLS); systemd: systemd-analyze for the unit checks.
+RFKON_DEB_PACKAGES=(mosquitto libsystemd-dev pkg-config gcc openssl systemd)
 
 rfkon_log() { printf '[rfkon] %s\n' "$*" >&2; }
 
@@ -50,10 +52,18 @@ rfkon_venv() {
     if [ ! -x .venv/bin/python ]; then
         py=$(rfkon_python)
         rfkon_log "creating .venv with $py"
-        "$py" -m venv .venv || {
-            rfkon_log "python venv failed; as root: apt-get install python3-venv"
-            return 1
-        }
+        if ! "$py" -m venv .venv; then
+            rm -rf .venv
+            if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+                rfkon_log "python venv failed; installing python3-venv"
+                DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+                    python3-venv python3-dev >/dev/null
+                "$py" -m venv .venv || return 1
+            else
+                rfkon_log "python venv failed; as root: apt-get install python3-venv"
+                return 1
+            fi
+        fi
     fi
     extras="test"
     if pkg-config --exists libsystemd 2>/dev/null; then extras="test,systemd"; fi
@@ -62,7 +72,15 @@ rfkon_venv() {
     if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
         rfkon_log "installing rfkon[$extras] into .venv"
         .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >/dev/null
-        .venv/bin/python -m pip install -q --disable-pip-version-check -e "$root[$extras]"
+        if ! .venv/bin/python -m pip install -q --disable-pip-version-check -e "$root[$extras]"; then
+            [ "$extras" = test ] && return 1
+            # systemd-python builds from source; without a compiler or Python headers it fails.
+            # The daemons then run without sd_notify/journald (said once at start-up).
+            rfkon_log "installing with the systemd extra failed; installing rfkon[test] without it"
+            extras="test"
+            want="$(sha256sum pyproject.toml | cut -c1-16)-$extras"
+            .venv/bin/python -m pip install -q --disable-pip-version-check -e "$root[$extras]"
+        fi
         echo "$want" >"$stamp"
     fi
     export PATH="$root/.venv/bin:$PATH"
