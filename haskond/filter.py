@@ -24,9 +24,12 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from haskond.estimate import Estimator
 from haskond.measurement import MeasurementModel, MeasurementOptions
+from haskond.motion import MotionModel, wrap_inplace
 from haskond.pose import Pose
-from haskond.radiomap import CellIndexer, RadioMap, Raster
+from haskond.radiomap import RadioMap
+from haskond.recovery import Recovery
 from haskond.resample import Resampler
 
 F32 = np.float32
@@ -187,13 +190,11 @@ class ParticleFilter:
         self.model = MeasurementModel(radio_map, n, self.measurement_options)
         x0, y0, x1, y1 = radio_map.bounds
         # float32 rounding must not put a particle beyond the bounds
-        self._lo = np.array([[x0], [y0]], F32)
-        self._hi = np.array(
-            [[np.nextafter(F32(x1), F32(x0))], [np.nextafter(F32(y1), F32(y0))]], F32
-        )
+        lo = np.array([[x0], [y0]], F32)
+        hi = np.array([[np.nextafter(F32(x1), F32(x0))], [np.nextafter(F32(y1), F32(y0))]], F32)
         self._lo_hi = (
-            (float(self._lo[0, 0]), float(self._lo[1, 0])),
-            (float(self._hi[0, 0]), float(self._hi[1, 0])),
+            (float(lo[0, 0]), float(lo[1, 0])),
+            (float(hi[0, 0]), float(hi[1, 0])),
         )
         # rows: x, y, theta (the state), cos theta, sin theta, 1 (for weighted moments)
         self._buf = np.zeros((6, n), F32)
@@ -203,64 +204,39 @@ class ParticleFilter:
         self._w = np.empty(n, F32)
         self._ll = np.empty(n + self.model.n_probes, F32)
         self._tmp = np.empty(n, F32)
-        self._tmp2 = np.empty((2, n), F32)
-        self._cs = np.empty((2, n), F32)
-        self._mask = np.empty(n, bool)
         self._resampler = Resampler(n, n, fo.resampling)
         self._units_stale = True
-        self._predicts_since_wrap = 0
-        # motion noise: three standard-normal rows, two rows of roughening (1-sigma roughen_m)
-        if fo.noise == "table":
-            size = max(1 << 15, 4 * n)
-            self._noise_table = self._rng.standard_normal((3, size), dtype=F32)
-            self._rough_table = self._rng.standard_normal((2, size), dtype=F32)
-            self._rough_table *= F32(fo.roughen_m)
-            self._noise_span = size - n + 1
-        elif fo.noise == "fresh":
-            self._noise_buf = np.empty((3, n), F32)
-            self._rough_buf = np.empty((2, n), F32)
-        else:
-            raise ValueError(f"unknown noise mode {fo.noise!r}")
-        self._uniform2 = np.empty((2, n), F32)
+        self.motion = MotionModel(
+            n,
+            self._rng,
+            alpha=fo.alpha,
+            roughen_m=fo.roughen_m,
+            roughen_rad=fo.roughen_rad,
+            jitter_m=fo.jitter_m,
+            noise=fo.noise,
+        )
         self._ap_index = radio_map.ap_index()
-        # recovery (sensor resetting around the landmarks that explain the scan best)
-        self._evidence_sum = 0.0
-        n_l = self.model.n_probes
-        self._probe_sum = np.zeros(n_l, F32)
-        self._probe_w = np.empty(n_l, F32)
-        self._inject_max = int(fo.recovery_max_fraction * n)
-        m_inj = max(self._inject_max, 1)
-        self._inject_resampler = Resampler(n_l, m_inj, "systematic")
-        self._slots = self._rng.permutation(n).astype(np.intp)
-        self._inject_pick = self._rng.permutation(m_inj).astype(np.intp)
-        self._inj_anc = np.empty(m_inj, np.intp)
-        self._inj = np.empty(3 * m_inj, F32)
-        self._inj_noise = np.empty(3 * m_inj, F32)
-        probe_xy = radio_map.positions[self.model.probe_landmarks]
-        self._lm_x = probe_xy[:, 0].astype(F32)
-        self._lm_y = probe_xy[:, 1].astype(F32)
-        self._inject_sigma = F32(max(radio_map.median_spacing_m() / 2.0, 0.05))
-        # estimate
-        cell = fo.cluster_cell_m
-        self._cluster_raster = Raster(radio_map.bounds, cell)
-        self._cluster_cells = CellIndexer(self._cluster_raster, n)
-        self._cluster_idx = np.empty(n, np.intp)
-        nyc, nxc = self._cluster_raster.ny, self._cluster_raster.nx
-        self._hist = np.zeros(nyc * nxc, F32)
-        self._hist_pad = np.zeros((nyc + 2, nxc + 2), F32)
-        self._hist_rows = np.zeros((nyc + 2, nxc), F32)
-        self._hist_box = np.zeros((nyc, nxc), F32)
-        self._center = np.zeros((2, 1), F32)
-        self._have_center = False
-        self._cluster_r2 = F32((1.5 * cell) ** 2)
-        self._wm = np.empty(n, F32)
-        self._d2 = np.empty(n, F32)
-        self._mom = np.empty(6, F32)
-        self._mom_c = np.empty(6, F32)
-        self._dev = np.empty((3, n), F32)
-        self._wdev = np.empty((3, n), F32)
-        self._cov = np.empty((3, 3), F32)
-        self._sin_coef = np.empty(2, F32)
+        self.recovery = Recovery(
+            n,
+            radio_map.positions[self.model.probe_landmarks],
+            radio_map.median_spacing_m(),
+            self._rng,
+            enabled=fo.recovery != "off",
+            gap_lo=fo.recovery_gap_lo,
+            gap_hi=fo.recovery_gap_hi,
+            max_fraction=fo.recovery_max_fraction,
+            memory=fo.recovery_memory,
+        )
+        self.estimator = Estimator(
+            radio_map.bounds,
+            n,
+            mode=fo.estimate,
+            cluster_cell_m=fo.cluster_cell_m,
+            converged_radius_m=fo.converged_radius_m,
+            converged_weight=fo.converged_weight,
+            converged_heading_after_m=fo.converged_heading_after_m,
+            converged_heading_r=fo.converged_heading_r,
+        )
         self._last_log_evidence = 0.0
         self._uniform = True
         self._travel_m = 0.0
@@ -316,7 +292,7 @@ class ParticleFilter:
         self._buf[0] = x_m + draws[0]
         self._buf[1] = y_m + draws[1]
         self._buf[2] = theta_rad + draws[2]
-        _wrap_inplace(self._buf[2], self._tmp)
+        wrap_inplace(self._buf[2], self._tmp)
         self._after_reset()
 
     def _after_reset(self) -> None:
@@ -324,10 +300,9 @@ class ParticleFilter:
         self._w.fill(F32(1.0 / self.n))
         self._uniform = True
         self._units_stale = True
-        self._have_center = False
         self._travel_m = 0.0
-        self._evidence_sum = 0.0
-        self._probe_sum.fill(0.0)
+        self.estimator.reset()
+        self.recovery.reset()
 
     def _clamp(self) -> None:
         b = self._buf
@@ -339,83 +314,13 @@ class ParticleFilter:
 
     # -- predict ----------------------------------------------------------------------------
 
-    def _noise(self) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-        """Three rows of N(0, 1) and two rows of N(0, roughen_m^2), for one predict."""
-        n = self.n
-        if self.options.noise == "table":
-            r = int(self._rng.bit_generator.random_raw())  # one 64-bit draw, two offsets
-            span = self._noise_span
-            a, b = r % span, (r >> 32) % span
-            return self._noise_table[:, a : a + n], self._rough_table[:, b : b + n]
-        self._rng.standard_normal(out=self._noise_buf, dtype=F32)
-        self._rng.standard_normal(out=self._rough_buf, dtype=F32)
-        self._rough_buf *= F32(self.options.roughen_m)
-        return self._noise_buf, self._rough_buf
-
     def predict(self, dx_m: float, dy_m: float, dtheta_rad: float) -> None:
         """Move every particle by an odometry increment given in the robot frame of the
-        previous pose (metres, radians), with noise. No allocation."""
-        fo = self.options
-        s = self._buf
-        xy, th = s[:2], s[2]
+        previous pose (metres, radians), with noise (:class:`haskond.motion.MotionModel`).
+        No allocation."""
         self.stats.predicts += 1
-        moved = dx_m != 0.0 or dy_m != 0.0 or dtheta_rad != 0.0
         self._travel_m += math.hypot(dx_m, dy_m)
-        if fo.jitter_m is not None:
-            if moved:
-                cs, tmp = self._cs, self._tmp
-                np.cos(th, out=cs[0])
-                np.sin(th, out=cs[1])
-                # x += dx cos - dy sin ; y += dx sin + dy cos
-                np.multiply(cs, float(dx_m), out=self._tmp2)
-                xy += self._tmp2
-                np.multiply(cs[1], float(dy_m), out=tmp)
-                xy[0] -= tmp
-                np.multiply(cs[0], float(dy_m), out=tmp)
-                xy[1] += tmp
-                th += float(dtheta_rad)
-            u = self._uniform2
-            self._rng.random(out=u, dtype=F32)
-            u -= 0.5
-            u *= float(2.0 * fo.jitter_m)
-            xy += u
-        else:
-            a1, a2, a3, a4 = fo.alpha
-            trans = math.hypot(dx_m, dy_m)
-            rot1 = math.atan2(dy_m, dx_m) if trans > 1e-4 else 0.0
-            rot2 = _wrap_scalar(dtheta_rad - rot1)
-            # a reversing robot: take the noise of the equivalent forward motion (AMCL):
-            # the distance of each rotation from 0 or from pi, whichever is nearer
-            r1n = abs(rot1) if abs(rot1) <= HALF_PI else math.pi - abs(rot1)
-            r2n = abs(rot2) if abs(rot2) <= HALF_PI else math.pi - abs(rot2)
-            sd_r1 = math.sqrt(a1 * r1n * r1n + a2 * trans * trans)
-            sd_t = math.sqrt(a3 * trans * trans + a4 * (r1n * r1n + r2n * r2n))
-            # the second rotation's noise and the heading roughening share one draw
-            sd_r2 = math.sqrt(a1 * r2n * r2n + a2 * trans * trans + fo.roughen_rad**2)
-            noise, rough = self._noise()
-            if moved:
-                ang, t, cs = self._tmp, self._wm, self._cs
-                np.multiply(noise[0], float(-sd_r1), out=ang)
-                np.add(ang, th, out=ang)
-                ang += float(rot1)  # heading of the translation, with its noise
-                np.cos(ang, out=cs[0])
-                np.sin(ang, out=cs[1])
-                np.multiply(noise[1], float(-sd_t), out=t)
-                t += float(trans)
-                np.multiply(cs, t, out=cs)
-                xy += cs
-                np.multiply(noise[2], float(-sd_r2), out=th)
-                th += ang
-                th += float(rot2)
-            elif sd_r2 > 0:
-                np.multiply(noise[2], float(sd_r2), out=self._tmp)
-                th += self._tmp
-            if fo.roughen_m > 0:
-                xy += rough
-        self._predicts_since_wrap += 1
-        if self._predicts_since_wrap >= 64:
-            _wrap_inplace(th, self._tmp)
-            self._predicts_since_wrap = 0
+        self.motion.apply(self._buf, dx_m, dy_m, dtheta_rad, self._rng)
         self._clamp()
         self._units_stale = True
 
@@ -523,22 +428,7 @@ class ParticleFilter:
 
     def _recovery_count(self, probe: NDArray[np.float32]) -> int:
         """How many particles to re-seed around the best landmarks for the recent scans."""
-        fo = self.options
-        if fo.recovery == "off" or self._inject_max == 0:
-            return 0
-        acc = self._probe_sum
-        np.multiply(acc, float(fo.recovery_memory), out=acc)
-        np.add(acc, probe, out=acc)
-        self._evidence_sum = fo.recovery_memory * self._evidence_sum + self._last_log_evidence
-        best = float(np.maximum.reduce(acc))
-        gap = best - self._evidence_sum
-        frac = (gap - fo.recovery_gap_lo) / (fo.recovery_gap_hi - fo.recovery_gap_lo)
-        count = int(min(1.0, frac) * self._inject_max) if frac > 0.0 else 0
-        if count:
-            pw = self._probe_w
-            np.subtract(acc, float(best), out=pw)
-            np.exp(pw, out=pw)
-        return count
+        return self.recovery.count(probe, self._last_log_evidence)
 
     def _resample(self, inject: int) -> None:
         self.stats.resamples += 1
@@ -546,175 +436,16 @@ class ParticleFilter:
         self._buf[:3].take(anc, axis=1, out=self._spare[:3], mode="clip")
         self._buf, self._spare = self._spare, self._buf
         if inject:
-            self._inject(inject)
+            self.stats.injected += inject
+            self.recovery.inject(self._buf, inject, self._rng)
+            self._clamp()
         self._w.fill(1.0 / self.n)
         self._uniform = True
         self._units_stale = True
 
-    def _inject(self, count: int) -> None:
-        """Replace ``count`` particles by draws around landmarks weighted by the scan."""
-        self.stats.injected += count
-        anc_all = self._inject_resampler.draw(self._probe_w, self._rng)
-        anc = self._inj_anc[:count]
-        anc_all.take(self._inject_pick[:count], out=anc, mode="clip")
-        inj = self._inj[: 3 * count].reshape(3, count)
-        noise = self._inj_noise[: 3 * count].reshape(3, count)
-        self._rng.standard_normal(out=noise, dtype=F32)
-        self._lm_x.take(anc, out=inj[0], mode="clip")
-        self._lm_y.take(anc, out=inj[1], mode="clip")
-        noise[:2] *= self._inject_sigma
-        inj[:2] += noise[:2]
-        self._rng.random(out=inj[2], dtype=F32)
-        inj[2] *= float(TWO_PI)
-        inj[2] -= float(math.pi)
-        slots = self._slots[:count]
-        for r in range(3):
-            self._buf[r][slots] = inj[r]
-        self._clamp()
-
     # -- estimate ---------------------------------------------------------------------------
 
     def estimate(self) -> Pose:
-        """The point estimate with the whole set's 3 x 3 covariance (1-sigma squared).
-
-        ``estimate="cluster"``: the weighted mean of the particles within 1.5 cluster cells
-        of the strongest mode, so it does not land between two modes. When the whole set is
-        compact (1-sigma spread s at most a tenth of that radius R) it is the whole set's
-        mean: by Chebyshev at most s^2/R^2 (1%) of the weight lies beyond R, which moves the
-        mean by less than s^2/R (under 0.15 m / 10 = 1.5 cm even at the largest such s).
-        Otherwise one mean-shift step from the last estimate (two after a reset), and when
-        that cluster holds less than half the weight, a search from the densest 3 x 3 block
-        of a weight histogram. ``"mean"``: the weighted mean of all particles.
-        Headings are averaged on the circle.
-        """
-        b, w = self._buf, self._w
-        np.cos(b[2], out=b[3])
-        np.sin(b[2], out=b[4])
-        mom = np.dot(b, w, out=self._mom)
-        total = float(mom[5])
-        mx, my = self._inside(float(mom[0]) / total, float(mom[1]) / total)
-        mth = math.atan2(float(mom[4]), float(mom[3]))
-        cov = self._covariance(mx, my, mth, total)
-        ess = self.ess
-        fo = self.options
-        spread2 = max(float(cov[0, 0] + cov[1, 1]), 0.0)
-        heading_r = math.hypot(float(mom[3]), float(mom[4])) / total
-        if fo.estimate == "mean":
-            converged = spread2 < fo.converged_radius_m**2 and self._heading_ok(heading_r)
-            return Pose(mx, my, mth, cov, converged, ess, self.n, 1.0)
-        r2 = float(self._cluster_r2)
-        if spread2 <= 0.01 * r2:
-            self._center[0, 0], self._center[1, 0] = mx, my
-            self._have_center = True
-            weight = 1.0 - spread2 / r2
-            converged = (
-                weight >= fo.converged_weight
-                and spread2 < fo.converged_radius_m**2
-                and self._heading_ok(heading_r)
-            )
-            return Pose(mx, my, mth, cov, converged, ess, self.n, weight)
-        if not self._have_center:
-            self._center[0, 0], self._center[1, 0] = mx, my
-        steps = 1 if self._have_center else 2
-        cx, cy, cth, weight, radius, hr = self._mean_shift(steps, total)
-        if weight < 0.5:  # another mode may be heavier: look for it
-            self._densest_block()
-            alt = self._mean_shift(2, total)
-            if alt[3] > weight:
-                cx, cy, cth, weight, radius, hr = alt
-            else:
-                self._center[0, 0], self._center[1, 0] = cx, cy
-        self._have_center = True
-        converged = (
-            weight >= fo.converged_weight
-            and radius < fo.converged_radius_m
-            and self._heading_ok(hr)
-        )
-        cx, cy = self._inside(cx, cy)
-        return Pose(cx, cy, cth, cov, converged, ess, self.n, weight)
-
-    def _heading_ok(self, resultant: float) -> bool:
-        """Heading concentrated enough for ``converged`` (only asked of a moving robot)."""
-        fo = self.options
-        return self._travel_m < fo.converged_heading_after_m or resultant >= fo.converged_heading_r
-
-    def _inside(self, x: float, y: float) -> tuple[float, float]:
-        """A float32 mean of clamped particles can round past the bounds: clamp it too."""
-        x0, y0, x1, y1 = self.map.bounds
-        return min(max(x, x0), x1), min(max(y, y0), y1)
-
-    def _covariance(self, mx: float, my: float, mth: float, total: float) -> NDArray[np.float64]:
-        """Weighted covariance of (x, y, theta) about the means; the heading deviation is
-        measured as sin(theta - mean), exact to third order for a concentrated heading and
-        bounded (0.5 rad^2 at most) for a uniform one. Rows 3 and 4 must hold cos/sin."""
-        b = self._buf
-        dev = self._dev
-        np.subtract(b[0], mx, out=dev[0])
-        np.subtract(b[1], my, out=dev[1])
-        # sin(theta - m) = cos(m) sin(theta) - sin(m) cos(theta)
-        self._sin_coef[0], self._sin_coef[1] = -math.sin(mth), math.cos(mth)
-        np.dot(self._sin_coef, b[3:5], out=dev[2])
-        np.multiply(dev, self._w, out=self._wdev)
-        c = np.dot(self._wdev, dev.T, out=self._cov)
-        c64 = c.astype(np.float64)
-        if total != 1.0:
-            c64 *= 1.0 / total
-        c64[1, 0], c64[2, 0], c64[2, 1] = c64[0, 1], c64[0, 2], c64[1, 2]  # exactly symmetric
-        return c64
-
-    def _mean_shift(
-        self, steps: int, total: float
-    ) -> tuple[float, float, float, float, float, float]:
-        """Mean-shift steps from ``self._center``: (x, y, theta, weight fraction, radius m,
-        heading resultant length)."""
-        b, w = self._buf, self._w
-        c, wm, d2, tmp2 = self._center, self._wm, self._d2, self._tmp2
-        mom = self._mom_c
-        weight = 0.0
-        for _ in range(steps):
-            np.subtract(b[:2], c, out=tmp2)
-            np.multiply(tmp2, tmp2, out=tmp2)
-            np.add(tmp2[0], tmp2[1], out=d2)
-            np.less_equal(d2, self._cluster_r2, out=self._mask)
-            np.multiply(w, self._mask, out=wm)
-            np.dot(b, wm, out=mom)
-            weight = float(mom[5])
-            if weight <= 0.0:
-                return float(c[0, 0]), float(c[1, 0]), 0.0, 0.0, math.inf, 0.0
-            c[0, 0] = float(mom[0]) / weight
-            c[1, 0] = float(mom[1]) / weight
-        radius = math.sqrt(max(float(np.dot(wm, d2)) / weight, 0.0))
-        cth = math.atan2(float(mom[4]), float(mom[3]))
-        heading_r = math.hypot(float(mom[3]), float(mom[4])) / weight
-        return float(c[0, 0]), float(c[1, 0]), cth, min(1.0, weight / total), radius, heading_r
-
-    def _densest_block(self) -> None:
-        """Put ``self._center`` at the centre of the heaviest 3 x 3 block of cluster cells."""
-        raster = self._cluster_raster
-        cells = self._cluster_cells.fill(self._buf[:2], self._cluster_idx)
-        hist = self._hist
-        hist.fill(0.0)
-        np.add.at(hist, cells, self._w)
-        ny, nx = raster.ny, raster.nx
-        pad, rows, box = self._hist_pad, self._hist_rows, self._hist_box
-        pad[1:-1, 1:-1] = hist.reshape(ny, nx)
-        np.add(pad[:, :-2], pad[:, 1:-1], out=rows)
-        rows += pad[:, 2:]
-        np.add(rows[:-2], rows[1:-1], out=box)
-        box += rows[2:]
-        iy, ix = divmod(int(np.argmax(box)), nx)
-        self._center[0, 0] = raster.x0 + (ix + 0.5) * raster.cell_m
-        self._center[1, 0] = raster.y0 + (iy + 0.5) * raster.cell_m
-
-
-def _wrap_scalar(a: float) -> float:
-    return (a + math.pi) % TWO_PI - math.pi
-
-
-def _wrap_inplace(a: NDArray[np.float32], tmp: NDArray[np.float32]) -> None:
-    """Wrap angles into [-pi, pi] in place: a -= 2 pi * rint(a / 2 pi) (``np.remainder`` on
-    float32 is ~20x slower)."""
-    np.multiply(a, float(1.0 / TWO_PI), out=tmp)
-    np.rint(tmp, out=tmp)
-    np.multiply(tmp, float(TWO_PI), out=tmp)
-    np.subtract(a, tmp, out=a)
+        """The point estimate with the whole set's 3 x 3 covariance (1-sigma squared):
+        :meth:`haskond.estimate.Estimator.estimate`."""
+        return self.estimator.estimate(self._buf, self._w, self.ess, self._travel_m)
