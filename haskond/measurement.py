@@ -68,6 +68,7 @@ class MeasurementOptions:
     detect_mid_dbm: float = -88.0
     detect_width_db: float = 3.0
     detect_p_min: float = 0.03
+    detect_prior_scans: float = 2.0
     temper: float | Literal["auto"] = "auto"
     k_eff: float = 6.0
     gp_kernel: Literal["matern12", "matern32"] = "matern12"
@@ -139,9 +140,16 @@ class MeasurementModel:
         sigma = np.clip(sigma, o.sigma_min_dbm, None)
         c_obs = -np.log(sigma)
         if o.missing == "detect":
-            p_det = o.detect_p_min + (1 - 2 * o.detect_p_min) / (
-                1 + np.exp(-(mu - o.detect_mid_dbm) / o.detect_width_db)
-            )
+            rate = _rate_field(radio_map, centers, o) if o.model == "nearest" else None
+            if o.model == "interpolated":
+                rate = _rate_field(radio_map, centers, o, spacing)
+            if rate is not None:  # detection counts known (version-2 map): measured rates
+                p_det = np.clip(rate, o.detect_p_min, 1.0 - o.detect_p_min)
+            else:  # version-1 map: a detection probability rising with the expected RSS
+                p_det = o.detect_p_min + (1 - 2 * o.detect_p_min) / (
+                    1 + np.exp(-(mu - o.detect_mid_dbm) / o.detect_width_db)
+                )
+            self.detection_probability = p_det
             miss = np.log1p(-p_det)
             c_obs = c_obs + np.log(p_det) - miss
             miss_total = miss.sum(axis=1)
@@ -389,7 +397,22 @@ def _gp_field(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Kriging of every AP's fingerprint at ``points``: mean (G, A) dBm, variance (G, 1) dB^2."""
     y = _filled_rss(radio_map, o)  # (L, A)
-    pos = radio_map.positions
+    mean, var = _krige(radio_map.positions, y, points, spacing_m, o)
+    lo = min(float(np.nanmin(radio_map.rss)) if np.any(~np.isnan(radio_map.rss)) else -100.0,
+             o.floor_dbm)  # fmt: skip
+    np.clip(mean, lo - 5.0, 0.0, out=mean)
+    return mean, var * o.gp_sigma_db**2
+
+
+def _krige(
+    pos: NDArray[np.float64],
+    y: NDArray[np.float64],
+    points: NDArray[np.float64],
+    spacing_m: float,
+    o: MeasurementOptions,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Simple kriging of the columns of ``y`` (L, A) at landmarks ``pos`` to ``points``
+    about each column's mean: (G, A) values and (G, 1) correlation-scale variance in [0, 1]."""
     length = max(o.gp_length_factor * spacing_m, 1e-3)
     prior = y.mean(axis=0)  # (A,)
     kernel = _KERNELS[o.gp_kernel]
@@ -405,10 +428,41 @@ def _gp_field(
         mean[s : s + chunk] = prior + k_pl @ alpha
         v = np.linalg.solve(chol, k_pl.T)  # (L, g)
         var[s : s + chunk, 0] = np.clip(1.0 - np.sum(v * v, axis=0), 0.0, 1.0)
-    lo = min(float(np.nanmin(radio_map.rss)) if np.any(~np.isnan(radio_map.rss)) else -100.0,
-             o.floor_dbm)  # fmt: skip
-    np.clip(mean, lo - 5.0, 0.0, out=mean)
-    return mean, var * o.gp_sigma_db**2
+    return mean, var
+
+
+def landmark_detection_rate(
+    radio_map: RadioMap, prior_scans: float
+) -> NDArray[np.float64] | None:
+    """Posterior-mean detection rate (L, A) of each AP at each landmark, or None when the
+    map has no ``count`` and ``n_scans`` (version 1).
+
+    Beta prior of strength ``prior_scans`` (in scans) centred on the AP's map-wide rate
+    (its detections over all scans), so 0 of 1 and 1 of 1 are not certainties and a
+    landmark with many scans speaks for itself: ``(c + s p_a) / (n + s)``.
+    """
+    cnt, n_scans = radio_map.count, radio_map.n_scans
+    if cnt is None or n_scans is None:
+        return None
+    c = cnt.astype(np.float64)
+    n = n_scans.astype(np.float64)[:, None]
+    p_ap = (c.sum(axis=0) + 0.5) / (float(n.sum()) + 1.0)  # (A,), never exactly 0 or 1
+    return (c + prior_scans * p_ap) / (n + prior_scans)
+
+
+def _rate_field(
+    radio_map: RadioMap,
+    points: NDArray[np.float64],
+    o: MeasurementOptions,
+    spacing_m: float | None = None,
+) -> NDArray[np.float64] | None:
+    """Detection rate (U, A) per unit: the landmarks' own (``nearest``, ``spacing_m`` None)
+    or kriged between them like the RSS field, clipped into [0, 1]. None for v1 maps."""
+    rate = landmark_detection_rate(radio_map, o.detect_prior_scans)
+    if rate is None or spacing_m is None:
+        return rate
+    field, _ = _krige(radio_map.positions, rate, points, spacing_m, o)
+    return np.clip(field, 0.0, 1.0, out=field)
 
 
 def _pairwise(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
