@@ -88,9 +88,12 @@ class FilterOptions:
     noise: Literal["table", "fresh"] = "table"
     recovery: Literal["sensor", "off"] = "sensor"
     recovery_gap_lo: float = 3.0
-    recovery_gap_hi: float = 10.0
+    recovery_gap_hi: float = 6.0
     recovery_max_fraction: float = 0.25
     recovery_memory: float = 0.7
+    recovery_slow_rate: float = 0.05
+    recovery_gap_floor: float = 1.0
+    recovery_prior_scans: float = 3.0
     ess_floor: float = 0.0
     estimate: Literal["cluster", "mean"] = "cluster"
     cluster_cell_m: float = 1.0
@@ -226,6 +229,9 @@ class ParticleFilter:
             gap_hi=fo.recovery_gap_hi,
             max_fraction=fo.recovery_max_fraction,
             memory=fo.recovery_memory,
+            slow_rate=fo.recovery_slow_rate,
+            gap_floor=fo.recovery_gap_floor,
+            prior_scans=fo.recovery_prior_scans,
         )
         self.estimator = Estimator(
             radio_map.bounds,

@@ -3,10 +3,26 @@
 [P] pure: randomness from the caller's ``numpy.random.Generator``, no clock.
 
 Each update the filter hands over the log-likelihood of the scan at the map's probe
-landmarks and the belief's log evidence. :meth:`Recovery.count` decides how many particles
-to re-draw; :meth:`Recovery.inject` replaces that many (at fixed random slots) by draws
-around landmarks in proportion to their accumulated likelihood, with uniform headings.
-All buffers are allocated in ``__init__``.
+landmarks and the belief's log evidence. The test statistic is the scan's *gap*: the best
+probe's log-likelihood minus the belief's log evidence (nats, tempered). A correct belief
+has a gap too (real scans fit no landmark exactly, the best of many landmarks wins by chance,
+the robot is between landmarks), of a size that depends on the building, so the trigger is
+calibrated against the gaps this filter has seen, as augmented MCL compares short- and
+long-term averages of the measurement likelihood:
+
+* a fast average of the gap (weight ``1 - memory`` on the newest scan);
+* a slow running mean and standard deviation of the gap (rate ``slow_rate``, a plain mean
+  over the first ``1 / slow_rate`` scans), starting after every reset from a prior of
+  ``prior_scans`` pseudo-scans of gap 0 with the standard deviation ``gap_floor`` (a correct
+  belief explains a scan about as well as the best landmark), and updated with each gap
+  clipped to ``mean + gap_hi * std`` so a lost spell does not teach it that lost is normal;
+* ``z = (fast - mean) / max(std, gap_floor)``: from ``z = gap_lo`` to ``gap_hi`` the
+  injected fraction rises linearly to ``max_fraction``.
+
+:meth:`Recovery.inject` replaces that many particles (at fixed random slots) by draws
+around probe landmarks in proportion to their likelihood of the recent scans (each earlier
+scan discounted by ``memory``), with uniform headings. All buffers are allocated in
+``__init__``.
 """
 
 from __future__ import annotations
@@ -23,7 +39,7 @@ TWO_PI = 2.0 * math.pi
 
 
 class Recovery:
-    """Sensor resetting around the probe landmarks.
+    """Sensor resetting around the probe landmarks, triggered by a calibrated gap test.
 
     Args:
         n: particles.
@@ -32,9 +48,14 @@ class Recovery:
             a 1-sigma of half of it (at least 5 cm).
         rng: draws the fixed injection slots at construction.
         enabled: False for ``recovery="off"``.
-        gap_lo, gap_hi: the evidence gap (nats) where injection starts and saturates.
+        gap_lo, gap_hi: the calibrated statistic ``z`` (in standard deviations of the gap)
+            where injection starts and saturates.
         max_fraction: the largest injected fraction of ``n``.
-        memory: per-scan discount of the accumulated log-likelihoods.
+        memory: per-scan discount of the fast gap average and of the accumulated probe
+            log-likelihoods.
+        slow_rate: rate of the slow gap statistics.
+        gap_floor: the smallest standard deviation of the gap (nats).
+        prior_scans: weight (scans) of the prior of the slow statistics after a reset.
     """
 
     def __init__(
@@ -49,13 +70,22 @@ class Recovery:
         gap_hi: float,
         max_fraction: float,
         memory: float,
+        slow_rate: float = 0.05,
+        gap_floor: float = 1.0,
+        prior_scans: float = 3.0,
     ) -> None:
+        if not gap_hi > gap_lo:
+            raise ValueError("recovery_gap_hi must exceed recovery_gap_lo")
+        if not 0.0 < slow_rate <= 1.0 or not 0.0 <= memory < 1.0 or not gap_floor > 0.0:
+            raise ValueError("need 0 < slow_rate <= 1, 0 <= memory < 1, gap_floor > 0")
         self.n = n
         self.enabled = enabled
         self.gap_lo, self.gap_hi = gap_lo, gap_hi
         self.memory = memory
+        self.slow_rate = slow_rate
+        self.gap_floor = gap_floor
+        self.prior_scans = prior_scans
         n_l = probe_xy_m.shape[0]
-        self._evidence_sum = 0.0
         self._probe_sum = np.zeros(n_l, F32)
         self._probe_w = np.empty(n_l, F32)
         self.max_count = int(max_fraction * n)
@@ -69,11 +99,17 @@ class Recovery:
         self._lm_x = probe_xy_m[:, 0].astype(F32)
         self._lm_y = probe_xy_m[:, 1].astype(F32)
         self._sigma = F32(max(spacing_m / 2.0, 0.05))
+        self.reset()
 
     def reset(self) -> None:
-        """Forget the accumulated evidence (after a reset of the belief)."""
-        self._evidence_sum = 0.0
+        """Forget the accumulated evidence and the gap statistics (after a reset)."""
         self._probe_sum.fill(0.0)
+        self.scans = 0
+        self.gap = 0.0  # the last scan's gap (nats)
+        self.fast = 0.0
+        self.mean = 0.0
+        self.var = self.gap_floor**2
+        self.z = 0.0  # the last scan's calibrated statistic
 
     def count(self, probe_ll: NDArray[np.float32], log_evidence: float) -> int:
         """How many particles to re-seed, given this scan's (tempered) log-likelihood at
@@ -83,14 +119,22 @@ class Recovery:
         acc = self._probe_sum
         np.multiply(acc, float(self.memory), out=acc)
         np.add(acc, probe_ll, out=acc)
-        self._evidence_sum = self.memory * self._evidence_sum + log_evidence
-        best = float(np.maximum.reduce(acc))
-        gap = best - self._evidence_sum
-        frac = (gap - self.gap_lo) / (self.gap_hi - self.gap_lo)
+        g = float(np.maximum.reduce(probe_ll)) - log_evidence
+        self.gap = g
+        self.fast = g if self.scans == 0 else self.memory * self.fast + (1.0 - self.memory) * g
+        std = max(math.sqrt(self.var), self.gap_floor)
+        self.z = z = (self.fast - self.mean) / std
+        # slow statistics: a running mean over the prior and the first scans, then an EMA
+        self.scans += 1
+        rate = max(self.slow_rate, 1.0 / (self.scans + self.prior_scans))
+        d = min(g, self.mean + self.gap_hi * std) - self.mean
+        self.mean += rate * d
+        self.var += rate * ((1.0 - rate) * d * d - self.var)
+        frac = (z - self.gap_lo) / (self.gap_hi - self.gap_lo)
         count = int(min(1.0, frac) * self.max_count) if frac > 0.0 else 0
         if count:
             pw = self._probe_w
-            np.subtract(acc, float(best), out=pw)
+            np.subtract(acc, float(np.maximum.reduce(acc)), out=pw)
             np.exp(pw, out=pw)
         return count
 
