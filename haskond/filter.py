@@ -63,12 +63,16 @@ class FilterOptions:
             floor, so the set does not collapse onto the few particles that happened to be
             nearest the truth; 0 disables it (paper).
         recovery: ``"sensor"`` injects particles around the landmarks that explain the
-            recent scans best when the belief explains them much worse (sensor resetting);
-            ``"off"`` (paper). The test statistic is the gap, in nats, between the best
-            landmark's and the belief's log-likelihood of the recent scans (each earlier
-            scan discounted by ``recovery_memory``); from ``recovery_gap_lo`` to
-            ``recovery_gap_hi`` the injected fraction rises linearly to
-            ``recovery_max_fraction``.
+            recent scans best when the belief explains them much worse than a correct
+            belief does (sensor resetting); ``"off"`` (paper). The test
+            (:mod:`haskond.recovery`) standardises the gap, in nats, between the best
+            landmark's and the belief's log-likelihood of the recent scans (earlier scans
+            discounted by ``recovery_memory`` per scan and per landmark spacing travelled)
+            by its own running mean and standard deviation (at least
+            ``recovery_gap_floor``; rate at least ``recovery_slow_rate``; the prior 0 +-
+            ``recovery_gap_floor`` for the first ``recovery_prior_scans`` scans after a
+            reset); from ``recovery_gap_lo`` to ``recovery_gap_hi`` standard deviations the
+            injected fraction rises linearly to ``recovery_max_fraction``.
         estimate: ``"cluster"`` (weighted mean of the strongest cluster) or ``"mean"``.
         cluster_cell_m: the cluster histogram's cell; the cluster is the particles within
             1.5 cells of its mode.
@@ -81,7 +85,7 @@ class FilterOptions:
 
     resampling: Literal["systematic", "multinomial"] = "systematic"
     resample_threshold: float = 0.5
-    alpha: tuple[float, float, float, float] = (0.02, 0.02, 0.01, 0.002)
+    alpha: tuple[float, float, float, float] = (0.02, 0.002, 0.01, 0.002)
     roughen_m: float = 0.02
     roughen_rad: float = 0.005
     jitter_m: float | None = None
@@ -93,7 +97,7 @@ class FilterOptions:
     recovery_memory: float = 0.7
     recovery_slow_rate: float = 0.05
     recovery_gap_floor: float = 1.0
-    recovery_prior_scans: float = 3.0
+    recovery_prior_scans: float = 5.0
     ess_floor: float = 0.0
     estimate: Literal["cluster", "mean"] = "cluster"
     cluster_cell_m: float = 1.0
@@ -246,6 +250,7 @@ class ParticleFilter:
         self._last_log_evidence = 0.0
         self._uniform = True
         self._travel_m = 0.0
+        self._moved_m = 0.0
         self.reset_uniform()
 
     # -- state access -----------------------------------------------------------------------
@@ -307,6 +312,7 @@ class ParticleFilter:
         self._uniform = True
         self._units_stale = True
         self._travel_m = 0.0
+        self._moved_m = 0.0
         self.estimator.reset()
         self.recovery.reset()
 
@@ -325,7 +331,9 @@ class ParticleFilter:
         previous pose (metres, radians), with noise (:class:`haskond.motion.MotionModel`).
         No allocation."""
         self.stats.predicts += 1
-        self._travel_m += math.hypot(dx_m, dy_m)
+        step_m = math.hypot(dx_m, dy_m)
+        self._travel_m += step_m
+        self._moved_m += step_m
         self.motion.apply(self._buf, dx_m, dy_m, dtheta_rad, self._rng)
         self._clamp()
         self._units_stale = True
@@ -434,7 +442,8 @@ class ParticleFilter:
 
     def _recovery_count(self, probe: NDArray[np.float32]) -> int:
         """How many particles to re-seed around the best landmarks for the recent scans."""
-        return self.recovery.count(probe, self._last_log_evidence)
+        moved, self._moved_m = self._moved_m, 0.0
+        return self.recovery.count(probe, self._last_log_evidence, moved)
 
     def _resample(self, inject: int) -> None:
         self.stats.resamples += 1

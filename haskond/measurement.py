@@ -431,9 +431,7 @@ def _krige(
     return mean, var
 
 
-def landmark_detection_rate(
-    radio_map: RadioMap, prior_scans: float
-) -> NDArray[np.float64] | None:
+def landmark_detection_rate(radio_map: RadioMap, prior_scans: float) -> NDArray[np.float64] | None:
     """Posterior-mean detection rate (L, A) of each AP at each landmark, or None when the
     map has no ``count`` and ``n_scans`` (version 1).
 

@@ -3,26 +3,27 @@
 [P] pure: randomness from the caller's ``numpy.random.Generator``, no clock.
 
 Each update the filter hands over the log-likelihood of the scan at the map's probe
-landmarks and the belief's log evidence. The test statistic is the scan's *gap*: the best
-probe's log-likelihood minus the belief's log evidence (nats, tempered). A correct belief
-has a gap too (real scans fit no landmark exactly, the best of many landmarks wins by chance,
-the robot is between landmarks), of a size that depends on the building, so the trigger is
-calibrated against the gaps this filter has seen, as augmented MCL compares short- and
-long-term averages of the measurement likelihood:
+landmarks, the belief's log evidence and how far the odometry moved since the last scan.
+The test statistic is the *gap*: the best probe's log-likelihood of the recent scans minus
+the belief's (nats, tempered), each earlier scan discounted by ``memory`` per scan and by
+``memory`` again per landmark spacing travelled (a scan taken elsewhere says little about
+a landmark here). A correct belief has a gap too (real scans fit no landmark exactly, the
+best of many landmarks wins by chance, the robot is between landmarks), of a size that
+depends on the building, so the trigger is calibrated against the gaps this filter has seen,
+as augmented MCL compares short- and long-term averages of the measurement likelihood:
 
-* a fast average of the gap (weight ``1 - memory`` on the newest scan);
-* a slow running mean and standard deviation of the gap (rate ``slow_rate``, a plain mean
-  over the first ``1 / slow_rate`` scans), starting after every reset from a prior of
-  ``prior_scans`` pseudo-scans of gap 0 with the standard deviation ``gap_floor`` (a correct
-  belief explains a scan about as well as the best landmark), and updated with each gap
-  clipped to ``mean + gap_hi * std`` so a lost spell does not teach it that lost is normal;
-* ``z = (fast - mean) / max(std, gap_floor)``: from ``z = gap_lo`` to ``gap_hi`` the
+* for the first ``prior_scans`` scans after a reset the reference is the prior: mean 0 (a
+  correct belief explains the scans about as well as the best landmark), standard
+  deviation ``gap_floor``; a wrong lock during global localisation is judged against it;
+* then a running mean and standard deviation of the gap (a plain mean at first, an EMA of
+  rate ``slow_rate`` later), each gap clipped to ``mean + gap_lo * std``, so one bad scan
+  teaches little and a lost spell is learnt as normal only slowly;
+* ``z = (gap - mean) / max(std, gap_floor)``: from ``z = gap_lo`` to ``gap_hi`` the
   injected fraction rises linearly to ``max_fraction``.
 
 :meth:`Recovery.inject` replaces that many particles (at fixed random slots) by draws
-around probe landmarks in proportion to their likelihood of the recent scans (each earlier
-scan discounted by ``memory``), with uniform headings. All buffers are allocated in
-``__init__``.
+around probe landmarks in proportion to their likelihood of the recent scans, with uniform
+headings. All buffers are allocated in ``__init__``.
 """
 
 from __future__ import annotations
@@ -51,11 +52,10 @@ class Recovery:
         gap_lo, gap_hi: the calibrated statistic ``z`` (in standard deviations of the gap)
             where injection starts and saturates.
         max_fraction: the largest injected fraction of ``n``.
-        memory: per-scan discount of the fast gap average and of the accumulated probe
-            log-likelihoods.
-        slow_rate: rate of the slow gap statistics.
-        gap_floor: the smallest standard deviation of the gap (nats).
-        prior_scans: weight (scans) of the prior of the slow statistics after a reset.
+        memory: discount of earlier scans, per scan and per landmark spacing travelled.
+        slow_rate: the smallest learning rate of the gap statistics.
+        gap_floor: the smallest standard deviation of the gap (nats), also the prior's.
+        prior_scans: scans after a reset judged against the prior before learning starts.
     """
 
     def __init__(
@@ -72,7 +72,7 @@ class Recovery:
         memory: float,
         slow_rate: float = 0.05,
         gap_floor: float = 1.0,
-        prior_scans: float = 3.0,
+        prior_scans: float = 5.0,
     ) -> None:
         if not gap_hi > gap_lo:
             raise ValueError("recovery_gap_hi must exceed recovery_gap_lo")
@@ -98,12 +98,14 @@ class Recovery:
         self._noise = np.empty(3 * m_inj, F32)
         self._lm_x = probe_xy_m[:, 0].astype(F32)
         self._lm_y = probe_xy_m[:, 1].astype(F32)
+        self.spacing_m = max(spacing_m, 1e-3)
         self._sigma = F32(max(spacing_m / 2.0, 0.05))
         self.reset()
 
     def reset(self) -> None:
         """Forget the accumulated evidence and the gap statistics (after a reset)."""
         self._probe_sum.fill(0.0)
+        self._evidence_sum = 0.0
         self.scans = 0
         self.gap = 0.0  # the last scan's gap (nats)
         self.fast = 0.0
@@ -111,30 +113,38 @@ class Recovery:
         self.var = self.gap_floor**2
         self.z = 0.0  # the last scan's calibrated statistic
 
-    def count(self, probe_ll: NDArray[np.float32], log_evidence: float) -> int:
+    def count(self, probe_ll: NDArray[np.float32], log_evidence: float, moved_m: float) -> int:
         """How many particles to re-seed, given this scan's (tempered) log-likelihood at
-        the probes and the belief's log evidence for it. No allocation."""
+        the probes, the belief's log evidence for it and the distance (m) the odometry
+        moved since the previous scan. No allocation."""
         if not self.enabled or self.max_count == 0:
             return 0
+        # earlier scans were taken elsewhere once the robot moves: discount them per
+        # landmark spacing travelled, on top of the per-scan memory
+        keep = self.memory ** (1.0 + moved_m / self.spacing_m)
         acc = self._probe_sum
-        np.multiply(acc, float(self.memory), out=acc)
+        np.multiply(acc, float(keep), out=acc)
         np.add(acc, probe_ll, out=acc)
-        g = float(np.maximum.reduce(probe_ll)) - log_evidence
-        self.gap = g
-        self.fast = g if self.scans == 0 else self.memory * self.fast + (1.0 - self.memory) * g
+        self._evidence_sum = keep * self._evidence_sum + log_evidence
+        best = float(np.maximum.reduce(acc))
+        self.gap = g = best - self._evidence_sum
         std = max(math.sqrt(self.var), self.gap_floor)
-        self.z = z = (self.fast - self.mean) / std
-        # slow statistics: a running mean over the prior and the first scans, then an EMA
+        self.z = z = (g - self.mean) / std
+        # slow statistics: the prior for the first prior_scans scans after a reset (the
+        # belief is still forming), then a running mean and an EMA; each gap clipped to
+        # mean + gap_lo * std, so a lost spell is learnt as normal only slowly
         self.scans += 1
-        rate = max(self.slow_rate, 1.0 / (self.scans + self.prior_scans))
-        d = min(g, self.mean + self.gap_hi * std) - self.mean
-        self.mean += rate * d
-        self.var += rate * ((1.0 - rate) * d * d - self.var)
+        learnt = self.scans - self.prior_scans
+        if learnt > 0:
+            rate = max(self.slow_rate, 1.0 / (learnt + 1.0))
+            d = min(g, self.mean + self.gap_lo * std) - self.mean
+            self.mean += rate * d
+            self.var += rate * ((1.0 - rate) * d * d - self.var)
         frac = (z - self.gap_lo) / (self.gap_hi - self.gap_lo)
         count = int(min(1.0, frac) * self.max_count) if frac > 0.0 else 0
         if count:
             pw = self._probe_w
-            np.subtract(acc, float(np.maximum.reduce(acc)), out=pw)
+            np.subtract(acc, best, out=pw)
             np.exp(pw, out=pw)
         return count
 
