@@ -27,6 +27,12 @@ Per floor (3 and 5):
   on, for the filter and for 3-NN (n = 408), so the figure includes the filter's initial
   convergence. An extra key ``mean_m_after_warmup`` gives the mean without the first
   ``WALK_WARMUP_STEPS`` steps (two stops), for both methods.
+* **Calibration** (issue 9 §3), in each filter entry, over the scans from the 6th of each
+  static point (its 6th to 12th estimates) and of the walk: ``inside_95_ellipse``, the
+  fraction whose truth lies in the pose's 95 % ellipse (Mahalanobis distance squared under
+  the x-y block of ``cov`` at most 5.991); ``converged_fraction``, the fraction flagged
+  ``converged``; ``converged_p95_m``, the p95 error of those; ``converged_radius_m``, the
+  radius the flag promises on that map.
 
 ``--filter-opt KEY=VALUE`` (repeatable) passes keyword options to ``ParticleFilter``; values
 ``true``/``false``/``none`` and numbers are parsed, anything else stays a string. Seeds of
@@ -56,6 +62,8 @@ from bench.common import emit, machine, parser
 ODOM_NOISE_FRAC = 0.05  # odometry noise sigma as a fraction of the true increment
 STATIC_MIN_SCANS = 12  # a static point with fewer scans cycles through them up to this many
 WALK_WARMUP_STEPS = 12  # the first two stops of the walk: left out of mean_m_after_warmup only
+CALIB_SKIP_SCANS = 5  # issue 9 §3: the calibration figures count from the 6th scan on
+CHI2_2D_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom
 TARGET_RATIO = 0.75  # issue 2 §5: filter mean error at least 25% below 3-NN's
 _STREAM_STATIC = 1  # SeedSequence stream tags: one per use of randomness
 _STREAM_WALK_FILTER = 2
@@ -149,6 +157,43 @@ def walk_odometry(
     return theta, odom
 
 
+class Calibration:
+    """Per scored scan (from the 6th scan of a point or of the walk): the error (m), whether
+    the truth lies in the pose's 95 % ellipse, whether the pose was ``converged``."""
+
+    def __init__(self) -> None:
+        self.errors: list[float] = []
+        self.inside: list[bool] = []
+        self.converged: list[bool] = []
+        self.radius_m: float | None = None
+
+    def add(self, pose: Any, x_m: float, y_m: float) -> None:
+        """Score one pose against the truth ``(x_m, y_m)``."""
+        ex, ey = x_m - pose.x, y_m - pose.y
+        c = np.asarray(pose.cov, dtype=np.float64)[:2, :2]
+        det = c[0, 0] * c[1, 1] - c[0, 1] * c[1, 0]
+        # Mahalanobis distance squared under the x-y block (a degenerate ellipse holds nothing)
+        d2 = (
+            (c[1, 1] * ex * ex - 2 * c[0, 1] * ex * ey + c[0, 0] * ey * ey) / det
+            if det > 0
+            else math.inf
+        )
+        self.errors.append(math.hypot(ex, ey))
+        self.inside.append(d2 <= CHI2_2D_95)
+        self.converged.append(bool(pose.converged))
+
+    def figures(self) -> dict[str, float | None]:
+        """``inside_95_ellipse``, ``converged_fraction``, ``converged_p95_m`` (None when never
+        converged) and the promised ``converged_radius_m``."""
+        e, conv = np.asarray(self.errors), np.asarray(self.converged, bool)
+        return {
+            "inside_95_ellipse": float(np.mean(self.inside)) if self.inside else None,
+            "converged_fraction": float(conv.mean()) if conv.size else None,
+            "converged_p95_m": float(np.percentile(e[conv], 95)) if conv.any() else None,
+            "converged_radius_m": self.radius_m,
+        }
+
+
 def _knn_errors(fp: uji.Fingerprints, test: uji.Samples) -> np.ndarray:
     """3-NN error (m) of every single scan of ``test`` on the map ``fp``."""
     scans = uji.align(test.rss_dbm, test.bssids, fp.bssids)
@@ -192,6 +237,7 @@ def run_static(
     floor: int,
     filter_opts: Mapping[str, Any],
     max_points: int | None = None,
+    calib: Calibration | None = None,
 ) -> tuple[np.ndarray, int]:
     """(a): final-estimate error (m) of each static point, and the number of ignored scans."""
     from haskond.filter import ParticleFilter
@@ -213,6 +259,8 @@ def run_static(
                 pf.predict(0.0, 0.0, 0.0)
             if pf.update(scans[j % len(scans)]) is False:
                 ignored += 1
+            if calib is not None and j >= CALIB_SKIP_SCANS:
+                calib.add(pf.estimate(), points[i, 0], points[i, 1])
         pose = pf.estimate()
         errors[i] = math.hypot(pose.x - points[i, 0], pose.y - points[i, 1])
     return errors, ignored
@@ -225,6 +273,7 @@ def run_walk(
     seed: int,
     floor: int,
     filter_opts: Mapping[str, Any],
+    calib: Calibration | None = None,
 ) -> tuple[np.ndarray, int]:
     """(b): error (m) of the filter's estimate at every walk step, and the ignored scans."""
     from haskond.filter import ParticleFilter
@@ -244,6 +293,10 @@ def run_walk(
             ignored += 1
         pose = pf.estimate()
         errors[k] = math.hypot(pose.x - walk.xy_m[k, 0], pose.y - walk.xy_m[k, 1])
+        if calib is not None and k >= CALIB_SKIP_SCANS:
+            calib.add(pose, walk.xy_m[k, 0], walk.xy_m[k, 1])
+    if calib is not None:
+        calib.radius_m = pf.converged_radius_m
     return errors, ignored
 
 
@@ -290,10 +343,22 @@ def run(
             why = _check_same_map(radio_map, fp)
             if why is not None:
                 warnings.append(f"floor {floor}: RadioMap.from_samples != numpy grouping: {why}")
-            err_a, ign_a = run_static(radio_map, static, n_particles, seed, floor, opts)
-            err_b, ign_b = run_walk(radio_map, walk, n_particles, seed, floor, opts)
-            floor_result["static"]["filter"] = {**uji.error_stats(err_a), "ignored_scans": ign_a}
-            floor_result["walk"]["filter"] = {**_walk_stats(err_b), "ignored_scans": ign_b}
+            cal_a, cal_b = Calibration(), Calibration()
+            err_a, ign_a = run_static(
+                radio_map, static, n_particles, seed, floor, opts, calib=cal_a
+            )
+            err_b, ign_b = run_walk(radio_map, walk, n_particles, seed, floor, opts, calib=cal_b)
+            cal_a.radius_m = cal_b.radius_m
+            floor_result["static"]["filter"] = {
+                **uji.error_stats(err_a),
+                "ignored_scans": ign_a,
+                **cal_a.figures(),
+            }
+            floor_result["walk"]["filter"] = {
+                **_walk_stats(err_b),
+                "ignored_scans": ign_b,
+                **cal_b.figures(),
+            }
         floor_result["time_s"] = round(time.perf_counter() - t0, 3)
         result[f"floor{floor}"] = floor_result
     result["params"] = {

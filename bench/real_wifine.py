@@ -17,9 +17,11 @@ Protocol (``bench/data/wifine_floor5/README.md``, issue 9):
 * **Scored**: from the 6th scan of each walk on (``SKIP_SCANS`` = 5): mean, median, p95 of
   the 2-D error; ``inside_95_ellipse``: the fraction of those scans whose truth lies in the
   pose's 95 % ellipse (Mahalanobis distance squared under the x-y block of ``cov`` at most
-  5.991); ``converged_fraction``: the fraction flagged ``converged``, with
-  ``converged_p95_m`` the p95 error of those; ``injected_per_scan``: recovery injections
-  (particles) per update over all scans.
+  5.991); ``converged_fraction``: the fraction flagged ``converged``;
+  ``injected_per_scan``: recovery injections (particles) per update over all scans.
+  ``filter_detail`` adds ``n``, ``converged_p95_m`` (p95 error of the converged scans),
+  ``converged_radius_m`` (what the flag promises on this map) and
+  ``injected_per_scan_after_5``.
 * **Baselines** on the same scans: ``knn``, 3-NN on the cell means of the detected values
   (-105 dBm for a missing value on either side); ``knn_all_scans``, 3-NN on cell means over
   all of a cell's rows with -105 dBm filled in for the misses.
@@ -84,9 +86,7 @@ def load_walk(path: Path) -> Walk:
 
 def load(kind: str, data_dir: Path = DATA_DIR) -> list[Walk]:
     """The ``train`` or ``test`` walks, in numeric file order."""
-    files = sorted(
-        (data_dir / kind).glob("*.csv"), key=lambda p: int(p.stem.rsplit("_", 1)[-1])
-    )
+    files = sorted((data_dir / kind).glob("*.csv"), key=lambda p: int(p.stem.rsplit("_", 1)[-1]))
     return [load_walk(p) for p in files]
 
 
@@ -169,7 +169,10 @@ def run_walk(
     )
     n = len(walk.xy_m)
     err, inside, conv = np.empty(n), np.zeros(n, bool), np.zeros(n, bool)
+    injected_early = updates_early = 0
     for k in range(n):
+        if k == SKIP_SCANS:
+            injected_early, updates_early = pf.stats.injected, pf.stats.updates
         if k > 0:
             dx, dy, dth = odom[k - 1]
             pf.predict(float(dx), float(dy), float(dth))
@@ -186,11 +189,14 @@ def run_walk(
         "converged": conv,
         "injected": pf.stats.injected,
         "updates": pf.stats.updates,
+        "injected_late": pf.stats.injected - injected_early if n > SKIP_SCANS else 0,
+        "updates_late": pf.stats.updates - updates_early if n > SKIP_SCANS else 0,
+        "converged_radius_m": pf.converged_radius_m,
     }
 
 
 def _stats(e: np.ndarray) -> dict[str, float | int]:
-    return {k: v for k, v in uji.error_stats(e).items() if k != "max_m"}
+    return {k: v for k, v in uji.error_stats(e).items() if k not in ("max_m", "n")}
 
 
 def run(
@@ -216,9 +222,13 @@ def run(
     radio_map = RadioMap.from_samples(pos, names, rss)
     cell_pos, det, all_mean, keep = knn_maps(pos, rss, cell)
     errs, inside, conv, knn_e, knn_all_e = [], [], [], [], []
-    injected = updates = 0
+    injected = updates = injected_late = updates_late = 0
+    radius_m = None
     for w_i, walk in enumerate(test):
         r = run_walk(radio_map, walk, names, n_particles, seed, w_i, opts)
+        radius_m = r["converged_radius_m"]
+        injected_late += r["injected_late"]
+        updates_late += r["updates_late"]
         errs.append(r["errors"][SKIP_SCANS:])
         inside.append(r["inside"][SKIP_SCANS:])
         conv.append(r["converged"][SKIP_SCANS:])
@@ -236,13 +246,19 @@ def run(
         **_stats(e),
         "inside_95_ellipse": float(np.concatenate(inside).mean()),
         "converged_fraction": float(c.mean()),
-        "converged_p95_m": float(np.percentile(e[c], 95)) if c.any() else None,
         "injected_per_scan": injected / max(updates, 1),
+    }
+    detail = {
+        "n": int(e.size),
+        "converged_p95_m": float(np.percentile(e[c], 95)) if c.any() else None,
+        "converged_radius_m": radius_m,
+        "injected_per_scan_after_5": injected_late / max(updates_late, 1),
     }
     return {
         "floor5": {
             "map": {"landmarks": radio_map.n_landmarks, "aps": radio_map.n_aps},
             "filter": filt,
+            "filter_detail": detail,
             "knn": _stats(np.concatenate(knn_e)),
             "knn_all_scans": _stats(np.concatenate(knn_all_e)),
             "time_s": round(time.perf_counter() - t0, 3),
@@ -269,17 +285,18 @@ def _text(result: Mapping[str, Any]) -> str:
         f"options {p['filter_opts'] or '{}'}; scored from scan {p['skip_scans'] + 1}",
         f"{'method':<15}{'mean_m':>8}{'median_m':>10}{'p95_m':>8}{'n':>6}",
     ]
+    n = f["filter_detail"]["n"]
     for name, key in (("filter", "filter"), ("3-NN", "knn"), ("3-NN all scans", "knn_all_scans")):
         s = f[key]
-        lines.append(
-            f"{name:<15}{s['mean_m']:>8.3f}{s['median_m']:>10.3f}{s['p95_m']:>8.3f}{s['n']:>6}"
-        )
-    fl = f["filter"]
+        lines.append(f"{name:<15}{s['mean_m']:>8.3f}{s['median_m']:>10.3f}{s['p95_m']:>8.3f}{n:>6}")
+    fl, d = f["filter"], f["filter_detail"]
+    p95c = "-" if d["converged_p95_m"] is None else f"{d['converged_p95_m']:.2f} m"
     lines.append(
-        f"filter: inside 95% ellipse {fl['inside_95_ellipse']:.3f}, converged "
-        f"{fl['converged_fraction']:.3f} (p95 when converged {fl['converged_p95_m']}), "
-        f"injected/scan {fl['injected_per_scan']:.1f}; targets mean <= {TARGET_MEAN_M} m, "
-        f"p95 <= {TARGET_P95_M} m"
+        f"filter: inside 95% ellipse {fl['inside_95_ellipse']:.3f}; converged "
+        f"{fl['converged_fraction']:.3f} (p95 error when converged {p95c}, promised "
+        f"{d['converged_radius_m']:.2f} m); injected/scan {fl['injected_per_scan']:.1f} "
+        f"({d['injected_per_scan_after_5']:.1f} from scan {p['skip_scans'] + 1}); "
+        f"targets mean <= {TARGET_MEAN_M} m, p95 <= {TARGET_P95_M} m"
     )
     return "\n".join(lines)
 

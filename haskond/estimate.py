@@ -20,6 +20,7 @@ from haskond.pose import Pose
 from haskond.radiomap import CellIndexer, Raster
 
 F32 = np.float32
+CHI2_2D_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom
 
 
 class Estimator:
@@ -30,8 +31,13 @@ class Estimator:
         n: particles.
         mode: ``"cluster"`` or ``"mean"``.
         cluster_cell_m: the cluster histogram's cell (m); the cluster radius is 1.5 cells.
-        converged_radius_m, converged_weight, converged_heading_after_m,
-            converged_heading_r: the ``converged`` rule (``FilterOptions``).
+        map_var_m2: added to the x and y variances of every covariance (m^2): the map and
+            model error the particle spread does not show (``FilterOptions.cov_map_factor``).
+        converged_radius_m: the radius ``converged`` promises (m): the reported 95 %
+            ellipse (of the cluster when the estimate is a cluster's) fits in a circle of
+            this radius.
+        converged_weight, converged_heading_after_m, converged_heading_r: the rest of
+            the ``converged`` rule (``FilterOptions``).
     """
 
     def __init__(
@@ -41,6 +47,7 @@ class Estimator:
         *,
         mode: Literal["cluster", "mean"],
         cluster_cell_m: float,
+        map_var_m2: float,
         converged_radius_m: float,
         converged_weight: float,
         converged_heading_after_m: float,
@@ -49,7 +56,10 @@ class Estimator:
         self.bounds = bounds
         self.n = n
         self.mode = mode
+        self.map_var_m2 = map_var_m2
         self.converged_radius_m = converged_radius_m
+        # the 95 % ellipse's semi-major axis is sqrt(CHI2_95 * largest variance)
+        self._var_max_m2 = converged_radius_m**2 / CHI2_2D_95 - map_var_m2
         self.converged_weight = converged_weight
         self.converged_heading_after_m = converged_heading_after_m
         self.converged_heading_r = converged_heading_r
@@ -104,11 +114,12 @@ class Estimator:
         mth = math.atan2(float(mom[4]), float(mom[3]))
         cov = self._covariance(b, w, mx, my, mth, total)
         n = self.n
-        spread2 = max(float(cov[0, 0] + cov[1, 1]), 0.0)
+        spread2 = max(float(cov[0, 0] + cov[1, 1]) - 2.0 * self.map_var_m2, 0.0)  # particles'
         heading_r = math.hypot(float(mom[3]), float(mom[4])) / total
-        radius_m = self.converged_radius_m
         if self.mode == "mean":
-            converged = spread2 < radius_m**2 and self._heading_ok(heading_r, travel_m)
+            converged = self._tight(_var_max(cov) - self.map_var_m2) and self._heading_ok(
+                heading_r, travel_m
+            )
             return Pose(mx, my, mth, cov, converged, ess, n, 1.0)
         r2 = float(self._cluster_r2)
         if spread2 <= 0.01 * r2:
@@ -117,7 +128,7 @@ class Estimator:
             weight = 1.0 - spread2 / r2
             converged = (
                 weight >= self.converged_weight
-                and spread2 < radius_m**2
+                and self._tight(_var_max(cov) - self.map_var_m2)
                 and self._heading_ok(heading_r, travel_m)
             )
             return Pose(mx, my, mth, cov, converged, ess, n, weight)
@@ -133,11 +144,19 @@ class Estimator:
             else:
                 self._center[0, 0], self._center[1, 0] = cx, cy
         self._have_center = True
+        # the cluster's largest variance is at most its radius^2 (the trace)
         converged = (
-            weight >= self.converged_weight and radius < radius_m and self._heading_ok(hr, travel_m)
+            weight >= self.converged_weight
+            and self._tight(radius * radius)
+            and self._heading_ok(hr, travel_m)
         )
         cx, cy = self._inside(cx, cy)
         return Pose(cx, cy, cth, cov, converged, ess, n, weight)
+
+    def _tight(self, var_m2: float) -> bool:
+        """The 95 % ellipse of particle variance ``var_m2`` (largest axis, m^2) plus the map
+        term fits in the promised radius."""
+        return var_m2 <= self._var_max_m2
 
     def _heading_ok(self, resultant: float, travel_m: float) -> bool:
         """Heading concentrated enough for ``converged`` (only asked of a moving robot)."""
@@ -172,6 +191,8 @@ class Estimator:
         if total != 1.0:
             c64 *= 1.0 / total
         c64[1, 0], c64[2, 0], c64[2, 1] = c64[0, 1], c64[0, 2], c64[1, 2]  # exactly symmetric
+        c64[0, 0] += self.map_var_m2
+        c64[1, 1] += self.map_var_m2
         return c64
 
     def _mean_shift(
@@ -216,3 +237,9 @@ class Estimator:
         iy, ix = divmod(int(np.argmax(box)), nx)
         self._center[0, 0] = raster.x0 + (ix + 0.5) * raster.cell_m
         self._center[1, 0] = raster.y0 + (iy + 0.5) * raster.cell_m
+
+
+def _var_max(cov: NDArray[np.float64]) -> float:
+    """The largest eigenvalue of the x-y block of ``cov`` (m^2)."""
+    a, b, d = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+    return 0.5 * (a + d) + math.sqrt(0.25 * (a - d) ** 2 + b * b)

@@ -76,11 +76,18 @@ class FilterOptions:
         estimate: ``"cluster"`` (weighted mean of the strongest cluster) or ``"mean"``.
         cluster_cell_m: the cluster histogram's cell; the cluster is the particles within
             1.5 cells of its mode.
-        converged_radius_m: ``converged`` needs the cluster's 1-sigma radius below this
-            and at least ``converged_weight`` of the weight in the cluster; once the robot
-            has moved ``converged_heading_after_m`` since the last reset (a moving robot's
-            heading matters and can be known), also a concentrated cluster heading: mean
-            resultant length at least ``converged_heading_r`` (0.9: about 26 degrees).
+        cov_map_factor: the pose covariance is the particles' plus ``cov_map_factor`` x
+            (median landmark spacing)^2 on x and on y: the map and model error a particle
+            cloud does not show (0.5, calibrated for 95 % coverage on three real floors,
+            ``docs/filter.md``; 0 in the paper preset).
+        converged_radius_m: the radius (m) ``converged`` promises: the reported 95 %
+            ellipse (of the cluster) fits in it; None: ``converged_radius_spacings`` x the
+            median landmark spacing (the map's resolution sets what can be promised).
+            ``converged`` also needs at least ``converged_weight`` of the weight in the
+            cluster; once the robot has moved ``converged_heading_after_m`` since the last
+            reset (a moving robot's heading matters and can be known), also a concentrated
+            cluster heading: mean resultant length at least ``converged_heading_r`` (0.9:
+            about 26 degrees).
     """
 
     resampling: Literal["systematic", "multinomial"] = "systematic"
@@ -101,7 +108,9 @@ class FilterOptions:
     ess_floor: float = 0.0
     estimate: Literal["cluster", "mean"] = "cluster"
     cluster_cell_m: float = 1.0
-    converged_radius_m: float = 0.5
+    cov_map_factor: float = 0.5
+    converged_radius_m: float | None = None
+    converged_radius_spacings: float = 3.0
     converged_weight: float = 0.9
     converged_heading_after_m: float = 0.5
     converged_heading_r: float = 0.9
@@ -116,6 +125,7 @@ class FilterOptions:
             noise="fresh",
             recovery="off",
             estimate="mean",
+            cov_map_factor=0.0,
         )
 
 
@@ -237,12 +247,19 @@ class ParticleFilter:
             gap_floor=fo.recovery_gap_floor,
             prior_scans=fo.recovery_prior_scans,
         )
+        spacing_m = radio_map.median_spacing_m()
+        self.converged_radius_m = (
+            fo.converged_radius_spacings * spacing_m
+            if fo.converged_radius_m is None
+            else float(fo.converged_radius_m)
+        )
         self.estimator = Estimator(
             radio_map.bounds,
             n,
             mode=fo.estimate,
             cluster_cell_m=fo.cluster_cell_m,
-            converged_radius_m=fo.converged_radius_m,
+            map_var_m2=fo.cov_map_factor * spacing_m**2,
+            converged_radius_m=self.converged_radius_m,
             converged_weight=fo.converged_weight,
             converged_heading_after_m=fo.converged_heading_after_m,
             converged_heading_r=fo.converged_heading_r,
