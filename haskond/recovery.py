@@ -22,7 +22,7 @@ as augmented MCL compares short- and long-term averages of the measurement likel
   injected fraction rises linearly to ``max_fraction``.
 
 :meth:`Recovery.inject` replaces that many particles (at fixed random slots) by draws
-around probe landmarks in proportion to their likelihood of the recent scans, with uniform
+around probe landmarks in proportion to their likelihood of the recent scans, keeping their
 headings. All buffers are allocated in ``__init__``.
 """
 
@@ -36,7 +36,6 @@ from numpy.typing import NDArray
 from haskond.resample import Resampler
 
 F32 = np.float32
-TWO_PI = 2.0 * math.pi
 
 
 class Recovery:
@@ -71,7 +70,7 @@ class Recovery:
         max_fraction: float,
         memory: float,
         slow_rate: float = 0.05,
-        gap_floor: float = 1.0,
+        gap_floor: float = 0.75,
         prior_scans: float = 5.0,
     ) -> None:
         if not gap_hi > gap_lo:
@@ -94,8 +93,8 @@ class Recovery:
         self._slots = rng.permutation(n).astype(np.intp)
         self._pick = rng.permutation(m_inj).astype(np.intp)
         self._anc = np.empty(m_inj, np.intp)
-        self._inj = np.empty(3 * m_inj, F32)
-        self._noise = np.empty(3 * m_inj, F32)
+        self._inj = np.empty(2 * m_inj, F32)
+        self._noise = np.empty(2 * m_inj, F32)
         self._lm_x = probe_xy_m[:, 0].astype(F32)
         self._lm_y = probe_xy_m[:, 1].astype(F32)
         self.spacing_m = max(spacing_m, 1e-3)
@@ -149,22 +148,21 @@ class Recovery:
         return count
 
     def inject(self, state: NDArray[np.float32], count: int, rng: np.random.Generator) -> None:
-        """Replace ``count`` (from :meth:`count`) particles of ``state`` (rows x, y, theta)
-        by draws around the probe landmarks weighted by the accumulated likelihood.
-        Positions are not clamped."""
+        """Move ``count`` (from :meth:`count`) particles of ``state`` (rows x, y, theta) to
+        draws around the probe landmarks weighted by the accumulated likelihood. They keep
+        their headings: a moving robot's heading comes from odometry, and the belief's
+        heading distribution is a better proposal than a uniform one (a stationary robot
+        does not care). Positions are not clamped. No allocation."""
         anc_all = self._resampler.draw(self._probe_w, rng)
         anc = self._anc[:count]
         anc_all.take(self._pick[:count], out=anc, mode="clip")
-        inj = self._inj[: 3 * count].reshape(3, count)
-        noise = self._noise[: 3 * count].reshape(3, count)
+        inj = self._inj[: 2 * count].reshape(2, count)
+        noise = self._noise[: 2 * count].reshape(2, count)
         rng.standard_normal(out=noise, dtype=F32)
         self._lm_x.take(anc, out=inj[0], mode="clip")
         self._lm_y.take(anc, out=inj[1], mode="clip")
-        noise[:2] *= self._sigma
-        inj[:2] += noise[:2]
-        rng.random(out=inj[2], dtype=F32)
-        inj[2] *= float(TWO_PI)
-        inj[2] -= float(math.pi)
+        noise *= self._sigma
+        inj += noise
         slots = self._slots[:count]
-        for r in range(3):
+        for r in range(2):
             state[r][slots] = inj[r]
