@@ -13,7 +13,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from haskond.measurement import CHUNK_APS, MeasurementModel, MeasurementOptions
+from haskond.measurement import (
+    CHUNK_APS,
+    MeasurementModel,
+    MeasurementOptions,
+    landmark_detection_rate,
+)
 from haskond.radiomap import RadioMap
 
 N_APS = 40  # more than two chunks of CHUNK_APS
@@ -329,4 +334,74 @@ def test_expected_but_missing_ap_counts_against_a_place_only_with_detect() -> No
     # float32 terms of magnitude ~10: 1e-4 is ~100 ulps
     assert gap == pytest.approx(
         math.log1p(-p_detect(-40.0)) - math.log1p(-p_detect(o.floor_dbm)), abs=1e-4
+    )
+
+
+# -- detection rates from the survey's counts (map format version 2) ----------------------
+
+
+def rate_map(n_scans: list[int] | None) -> RadioMap:
+    """Two places 8 m apart whose detected-only means are identical (-60, -80 dBm); the
+    weak AP was heard in 19 of 20 scans at A and in 1 of 20 at B (``n_scans`` None: the
+    same map without scan counts, version 1)."""
+    return RadioMap(
+        [[0.0, 0.0], [8.0, 0.0]],
+        ["0d:00:00:00:00:01", "0d:00:00:00:00:02"],
+        [[-60.0, -80.0], [-60.0, -80.0]],
+        std=[[3.0, 3.0], [3.0, 3.0]],
+        count=[[20, 19], [20, 1]],
+        n_scans=n_scans,
+    )
+
+
+def place_logliks(m: RadioMap, model_name: str, scan: list[tuple[int, float]]) -> np.ndarray:
+    """Log-likelihood of ``scan`` at the two landmarks (their units)."""
+    o = options(model=model_name, temper=1.0)
+    model = MeasurementModel(m, 2, o)
+    model.units_of(np.array([[0.0, 8.0], [0.0, 0.0]], np.float32))
+    set_scan(model, scan)
+    return model.loglik(len(scan), np.empty(2 + model.n_probes, np.float32))[:2].astype(float)
+
+
+@pytest.mark.parametrize("model_name", ["nearest", "interpolated"])
+def test_detection_rates_separate_places_with_identical_detected_means(model_name: str) -> None:
+    both = [(0, -60.0), (1, -80.0)]  # the weak AP heard
+    strong_only = [(0, -60.0)]  # the weak AP missed
+    v2 = rate_map([20, 20])
+    heard = place_logliks(v2, model_name, both)
+    missed = place_logliks(v2, model_name, strong_only)
+    # heard where it is nearly always heard (A) beats heard where it was rarely heard (B)
+    # by about log(19.x / 1.x) ~ 2.6 nats at the landmarks; missed: the other way round by
+    # about log(19 / 1); kriging two landmarks one correlation length apart smooths the
+    # rates towards each other (measured: 1.8 nats for the miss), hence 1.5
+    assert heard[0] - heard[1] > 1.5
+    assert missed[1] - missed[0] > 1.5
+    # the version-1 map (no scan counts) cannot tell them apart (interpolated: the raster
+    # cells holding the landmarks are not placed alike around them; measured 0.008 nats)
+    v1 = rate_map(None)
+    for scan in (both, strong_only):
+        ll = place_logliks(v1, model_name, scan)
+        assert ll[0] == pytest.approx(ll[1], abs=1e-5 if model_name == "nearest" else 0.05)
+
+
+def test_detection_rate_prior_keeps_single_scans_from_certainty() -> None:
+    m = RadioMap(
+        [[0.0, 0.0], [5.0, 0.0], [10.0, 0.0]],
+        ["0d:00:00:00:00:01", "0d:00:00:00:00:02"],
+        [[-70.0, np.nan], [-70.0, -75.0], [-70.0, -75.0]],
+        count=[[1, 0], [1, 1], [40, 40]],
+        n_scans=[1, 1, 40],
+    )
+    rate = landmark_detection_rate(m, prior_scans=2.0)
+    assert rate is not None
+    # 0 of 1 and 1 of 1 are not certainties (the AP is common here, so 0 of 1 stays likely)
+    assert 0.0 < rate[0, 1] < rate[1, 1] < 1.0
+    # 40 of 40: the landmark speaks for itself
+    assert rate[2, 1] > 0.95
+    # the prior is centred on the AP's map-wide rate ((41 + 0.5) / (42 + 1) for AP 2)
+    p_ap = 41.5 / 43.0
+    assert rate[0, 1] == pytest.approx(2.0 * p_ap / 3.0)
+    assert (
+        landmark_detection_rate(RadioMap([[0.0, 0.0]], ["0d:00:00:00:00:01"], [[-70.0]]), 2.0)
+        is None
     )
