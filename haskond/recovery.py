@@ -16,8 +16,10 @@ as augmented MCL compares short- and long-term averages of the measurement likel
   correct belief explains the scans about as well as the best landmark), standard
   deviation ``gap_floor``; a wrong lock during global localisation is judged against it;
 * then a running mean and standard deviation of the gap (a plain mean at first, an EMA of
-  rate ``slow_rate`` later), each gap clipped to ``mean + gap_lo * std``, so one bad scan
-  teaches little and a lost spell is learnt as normal only slowly;
+  rate ``slow_rate`` later); a gap beyond ``mean + gap_lo * std`` moves the mean as if it
+  were that value and leaves the spread alone, so one bad scan teaches little and a lost
+  spell is learnt as normal only slowly (about 1 / (slow_rate * gap_lo) scans per
+  standard deviation);
 * ``z = (gap - mean) / max(std, gap_floor)``: from ``z = gap_lo`` to ``gap_hi`` the
   injected fraction rises linearly to ``max_fraction``.
 
@@ -130,15 +132,17 @@ class Recovery:
         std = max(math.sqrt(self.var), self.gap_floor)
         self.z = z = (g - self.mean) / std
         # slow statistics: the prior for the first prior_scans scans after a reset (the
-        # belief is still forming), then a running mean and an EMA; each gap clipped to
-        # mean + gap_lo * std, so a lost spell is learnt as normal only slowly
+        # belief is still forming), then a running mean and an EMA, robust to lost spells
         self.scans += 1
         learnt = self.scans - self.prior_scans
         if learnt > 0:
             rate = max(self.slow_rate, 1.0 / (learnt + 1.0))
-            d = min(g, self.mean + self.gap_lo * std) - self.mean
-            self.mean += rate * d
-            self.var += rate * ((1.0 - rate) * d * d - self.var)
+            d = g - self.mean
+            if d > self.gap_lo * std:  # an outlier: the mean creeps, the spread is kept
+                self.mean += rate * self.gap_lo * std
+            else:
+                self.mean += rate * d
+                self.var += rate * ((1.0 - rate) * d * d - self.var)
         frac = (z - self.gap_lo) / (self.gap_hi - self.gap_lo)
         count = int(min(1.0, frac) * self.max_count) if frac > 0.0 else 0
         if count:
