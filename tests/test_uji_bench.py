@@ -234,3 +234,52 @@ def test_smoke_end_to_end_reduced() -> None:
     assert result["warnings"] == []
     again = real_uji.run(floors=[3], n_particles=100, seed=0, max_points=2, max_steps=20)
     assert again["floor3"]["walk"]["filter"] == floor["walk"]["filter"]  # seeded
+
+
+@pytest.mark.skipif(
+    not (_have("haskond.filter") and _have("haskond.radiomap")),
+    reason="haskond.filter / haskond.radiomap not written yet: no end-to-end smoke run",
+)
+def test_wifine_smoke_reduced() -> None:
+    from bench import real_wifine
+
+    result = real_wifine.run(n_particles=200, seed=0, max_walks=2, max_scans=12)
+    f = result["floor5"]
+    assert f["map"] == {"landmarks": 195, "aps": 217}  # the README's 195 cells, 217 APs
+    assert set(f["filter"]) == {
+        "mean_m", "median_m", "p95_m", "inside_95_ellipse", "converged_fraction",
+        "injected_per_scan",
+    }  # fmt: skip
+    assert set(f["knn"]) == set(f["knn_all_scans"]) == {"mean_m", "median_m", "p95_m"}
+    assert f["filter_detail"]["n"] == 2 * (12 - real_wifine.SKIP_SCANS)
+    for key in ("filter", "knn", "knn_all_scans"):
+        s = f[key]
+        assert math.isfinite(s["mean_m"]) and 0.0 <= s["median_m"] <= s["p95_m"] + 1e-12
+    assert 0.0 <= f["filter"]["inside_95_ellipse"] <= 1.0
+    assert 0.0 <= f["filter"]["converged_fraction"] <= 1.0
+    again = real_wifine.run(n_particles=200, seed=0, max_walks=2, max_scans=12)
+    assert again["floor5"]["filter"] == f["filter"]  # seeded
+
+
+def test_wifine_map_cells_follow_the_protocol() -> None:
+    from bench import real_wifine
+
+    train = real_wifine.load("train")
+    assert len(train) == 15 and sum(len(w.xy_m) for w in train) == 3008
+    pos, rss, cell = real_wifine.cell_samples(train)
+    # every row of a cell carries the cell's mean position, inside its 2 m cell
+    xy = np.concatenate([w.xy_m for w in train])
+    key = np.floor(xy / real_wifine.CELL_M)
+    for c in np.unique(cell)[:20]:
+        rows = cell == c
+        np.testing.assert_allclose(
+            pos[rows], np.broadcast_to(xy[rows].mean(axis=0), pos[rows].shape)
+        )
+        assert np.all(key[rows] == key[rows][0])
+    # 3-NN on the all-scans means of the whole test set: the README's 2.17 m
+    test = real_wifine.load("test")
+    cell_pos, _, all_mean, keep = real_wifine.knn_maps(pos, rss, cell)
+    scans = np.concatenate([w.rss_dbm for w in test])[:, keep]
+    truth = np.concatenate([w.xy_m for w in test])
+    est = uji.knn_locate(cell_pos, all_mean, scans, k=3, missing_dbm=-105.0)
+    assert np.hypot(*(est - truth).T).mean() == pytest.approx(2.17, abs=0.01)
