@@ -296,7 +296,7 @@ def run_walk(
         if calib is not None and k >= CALIB_SKIP_SCANS:
             calib.add(pose, walk.xy_m[k, 0], walk.xy_m[k, 1])
     if calib is not None:
-        calib.radius_m = pf.converged_radius_m
+        calib.radius_m = getattr(pf, "converged_radius_m", None)
     return errors, ignored
 
 

@@ -191,7 +191,7 @@ def run_walk(
         "updates": pf.stats.updates,
         "injected_late": pf.stats.injected - injected_early if n > SKIP_SCANS else 0,
         "updates_late": pf.stats.updates - updates_early if n > SKIP_SCANS else 0,
-        "converged_radius_m": pf.converged_radius_m,
+        "converged_radius_m": getattr(pf, "converged_radius_m", None),
     }
 
 
@@ -294,7 +294,7 @@ def _text(result: Mapping[str, Any]) -> str:
     lines.append(
         f"filter: inside 95% ellipse {fl['inside_95_ellipse']:.3f}; converged "
         f"{fl['converged_fraction']:.3f} (p95 error when converged {p95c}, promised "
-        f"{d['converged_radius_m']:.2f} m); injected/scan {fl['injected_per_scan']:.1f} "
+        f"{d['converged_radius_m'] or 0.0:.2f} m); injected/scan {fl['injected_per_scan']:.1f} "
         f"({d['injected_per_scan_after_5']:.1f} from scan {p['skip_scans'] + 1}); "
         f"targets mean <= {TARGET_MEAN_M} m, p95 <= {TARGET_P95_M} m"
     )
