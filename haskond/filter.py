@@ -9,9 +9,14 @@ constant-size objects; nothing scales with ``N`` and nothing grows, see tests).
 
 The default configuration differs from the paper's (``paper=True``) as documented in
 ``docs/filter.md``: an AMCL-style differential-drive motion model, the interpolated
-measurement model with a robust, tempered likelihood, systematic resampling, sensor
-resetting when the belief explains a scan much worse than the best landmark does, and the
-mean of the strongest cluster as the point estimate.
+measurement model with a robust, tempered, detection-aware likelihood, systematic
+resampling, sensor resetting when the belief explains the recent scans worse than the best
+landmark by much more than a correct belief does, the mean of the strongest cluster as the
+point estimate, and a covariance with a map term (``cov_map_factor``).
+
+Stages, each owning its buffers: :class:`haskond.motion.MotionModel` (predict),
+:class:`haskond.measurement.MeasurementModel` (score), :class:`haskond.resample.Resampler`,
+:class:`haskond.recovery.Recovery` (recover), :class:`haskond.estimate.Estimator`.
 """
 
 from __future__ import annotations
