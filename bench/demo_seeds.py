@@ -81,7 +81,7 @@ def replay_demo(seed: int, particles: int = 1000, radio_map: RadioMap | None = N
         events = list(log)
         loc = Localizer(m, log.header.robot, n_particles=particles, seed=seed)
         records = list(loc.run(events))
-    return DemoReplay(records, float(loc.filter.options.converged_radius_m), events[0].t_s)
+    return DemoReplay(records, float(loc.filter.converged_radius_m), events[0].t_s)
 
 
 def figures(seed: int, run: DemoReplay) -> SeedFigures:

@@ -307,8 +307,12 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         )
         before, after = moved[k - 1], moved[k]
         assert math.hypot(after["x"] - before["x"], after["y"] - before["y"]) < 0.5
+        # kept, not re-globalised (uniform would be ~18 m²): the new filter's cloud is a fresh
+        # Gaussian draw of the old covariance (its map term not counted twice) plus a 0.1 m
+        # floor and the motion since, so allow a quarter more and 0.2 m² (measured +0-10 %)
         trace = after["cov"][0] + after["cov"][4]
-        assert trace < before["cov"][0] + before["cov"][4] + 0.2, (before["cov"], after["cov"])
+        trace_before = before["cov"][0] + before["cov"][4]
+        assert trace < 1.25 * trace_before + 0.2, (before["cov"], after["cov"])
         h.sub.wait_for(
             lambda: [m for m in h.poses()[k:] if m["converged"] and m["stamp"] > after["stamp"]],
             "converged on the new map",
@@ -356,7 +360,9 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         assert status2["started_from"].startswith("saved pose"), status2["started_from"]
         # its first message is the belief it starts from: the saved pose, widened a little
         cov = first["cov"]
-        assert cov[0] + cov[4] < 1.0, cov  # local, not uniform over 10 x 10 m (about 16 m²)
+        # local, not uniform over 10 x 10 m (about 16 m² of particle spread plus the map
+        # term): the map term alone is 2 x cov_map_factor x spacing² = 2 x 0.6 x 1.2² = 1.7 m²
+        assert cov[0] + cov[4] < 4.0, cov
         assert math.hypot(first["x"] - saved["x"], first["y"] - saved["y"]) < 0.5
         h.sub.wait_for(  # the robot drove on meanwhile; WiFi pulls the estimate along
             lambda: [

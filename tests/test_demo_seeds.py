@@ -5,12 +5,13 @@ a regenerated golden cannot hide a filter that is right on seed 0 only. The figu
 from ``scripts/demo-seeds --seeds 0-15`` (``bench/demo_seeds.py``; docs/demo-seeds.md has
 the table). Each seed replays in about 0.25 s.
 
-What ``converged`` promises (docs/filter.md, FilterOptions): at least 90 % of the weight in
-the cluster, the cluster's 1-sigma radius under ``converged_radius_m`` (0.5 m) and, once the
-robot has moved, a concentrated heading. A 1-sigma radius r allows errors above r now and
-then, but not far above it: for a 2-D Gaussian of RMS radius r, P(error > 3 r) = e^-9, about
-1e-4 a record, 0.2 expected over the ~1,600 flagged records of 16 seeds. A flagged record
-more than 3 r off is a confidently wrong filter, not a spread-out one.
+What ``converged`` promises (docs/filter.md, FilterOptions): at least 90 % of the weight
+and 90 % of the particles in the cluster, the reported 95 % ellipse inside a circle of
+``converged_radius_m`` (3 x the median landmark spacing: 3.6 m on this 1.2 m grid) and, once
+the robot has moved, a concentrated heading. A 95 % promise allows an error over the radius
+now and then, but a flagged record more than the radius off on this small, well-covered map
+is a confidently wrong filter (none measured over 16 seeds since the particle-support rule;
+before it, seeds 10 and 13 were flagged 6.2 and 6.4 m off), so the tests allow none.
 """
 
 from __future__ import annotations
@@ -44,24 +45,16 @@ from bench.demo_seeds import main as demo_main  # noqa: E402
 
 SEEDS = range(16)
 
-# Bounds, from the figures measured over seeds 0-15 (docs/demo-seeds.md) with headroom for
-# retuning; each fails on a lost or biased filter (errors of metres).
-ALL_MEAN_BOUND_M = 0.75  # all poses; measured 0.295-0.408, seed 10 0.615 (a wrong mode to 16 s)
-SETTLED_MAX_BOUND_M = 1.0  # from pose 30 on; measured <= 0.61 m on every seed
-SETTLED_MEAN_BOUND_M = 0.40  # from pose 30 on; measured 0.25-0.27 m
-FIRST_CONVERGED_BY_S = 20.0  # measured 2.5-15.3 s after the start
-FLAGGED_MIN_FRACTION = 0.7  # of all records; measured 95-105 of 117 (0.81-0.90)
-GROSS_FACTOR = 3.0  # flagged error over 3 x converged_radius_m: confidently wrong (docstring)
-FLAGGED_P95_FACTOR = 1.25  # pooled p95 of flagged errors / radius; measured 0.49 / 0.5 = 0.98
-
-# Seed 10 drives off on a wrong mode (heading off by ~1.8 rad) until 16 s; at t = 15.3 s one
-# scan gives that mode 98.5 % of the weight while 157 of the 1000 particles (16 %) sit at the
-# truth with the right heading, and `converged` is flagged 6.24 m off. The flag reads one
-# scan's weights, not the particle set that carries the belief (docs/demo-seeds.md).
-KNOWN_CONFIDENTLY_WRONG = {
-    10: "converged at t = 15.3 s while 6.24 m off: the flag trusts one scan's weights while "
-    "16 % of the particles hold the true mode (docs/demo-seeds.md); remove when fixed"
-}
+# Bounds, from the figures measured over seeds 0-15 (`scripts/demo-seeds --seeds 0-15`;
+# docs/replay.md has the table) with headroom for retuning; each fails on a lost or biased
+# filter (errors of metres).
+ALL_MEAN_BOUND_M = 0.75  # all poses; measured 0.247-0.579 (seed 13: a wrong mode to ~15 s)
+SETTLED_MAX_BOUND_M = 1.0  # from pose 30 on; measured <= 0.66 m on every seed
+SETTLED_MEAN_BOUND_M = 0.40  # from pose 30 on; measured 0.21-0.27 m
+FIRST_CONVERGED_BY_S = 20.0  # measured 2.5-8.4 s after the start
+FLAGGED_MIN_FRACTION = 0.7  # of all records; measured 101-113 of 117 (0.86-0.97)
+GROSS_FACTOR = 1.0  # a flagged error over the promised radius: confidently wrong (docstring)
+FLAGGED_P95_BOUND_M = 1.0  # pooled p95 of flagged errors; measured 0.52 m (radius 3.6 m)
 
 
 @functools.cache
@@ -95,15 +88,7 @@ def test_demo_accuracy_over_seeds(seed: int) -> None:
     assert len(records) - SETTLED_AFTER > 80  # the settled part is most of the drive
 
 
-@pytest.mark.parametrize(
-    "seed",
-    [
-        pytest.param(s, marks=pytest.mark.xfail(strict=True, reason=KNOWN_CONFIDENTLY_WRONG[s]))
-        if s in KNOWN_CONFIDENTLY_WRONG
-        else s
-        for s in SEEDS
-    ],
-)
+@pytest.mark.parametrize("seed", SEEDS)
 def test_converged_is_never_flagged_far_beyond_its_radius(seed: int) -> None:
     records, fig = replay(seed)
     limit_m = GROSS_FACTOR * fig.radius_m
@@ -124,7 +109,7 @@ def test_flagged_errors_p95_within_the_radius_over_seeds() -> None:
         flagged += flagged_errors_m(run)
     assert len(flagged) > 1000
     p95 = float(np.percentile(flagged, 95))
-    assert p95 < FLAGGED_P95_FACTOR * radius_m, (p95, radius_m)
+    assert p95 < min(FLAGGED_P95_BOUND_M, radius_m), (p95, radius_m)
 
 
 def test_seed_figures_describe_the_records() -> None:

@@ -705,3 +705,16 @@ def test_converged_flag(paper: bool) -> None:
     assert pose.converged and pose.error_m(*PAPER_ROBOT_XY_M) < 0.5
     pf.reset_uniform()
     assert not pf.estimate().converged
+
+
+@pytest.mark.parametrize("sd_m", [0.3, 2.0])
+def test_a_reported_pose_handed_back_is_not_widened_by_the_map_term(sd_m: float) -> None:
+    # Map swaps, restarts and initial poses re-draw the particles from a pose covariance as
+    # estimate() reports it (particles + cov_map_factor x spacing^2): the map term must not
+    # be counted twice, or every hand-over would widen the belief by 2 x 0.6 x spacing^2.
+    pf = ParticleFilter(world_map(), 4000, seed=5)
+    cov = np.diag([sd_m**2, sd_m**2, 0.01]) + np.diag([1, 1, 0]) * pf.estimator.map_var_m2
+    pf.reset_gaussian(5.0, 5.0, 0.3, cov)
+    back = pf.estimate().cov
+    # sampling error of a 4,000-draw variance is about 2 % (sqrt(2 / 4000))
+    np.testing.assert_allclose(np.diag(back)[:2], np.diag(cov)[:2], rtol=0.08)

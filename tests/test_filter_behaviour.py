@@ -215,9 +215,9 @@ def test_moving_robot_with_unknown_heading_is_not_converged(paper: bool) -> None
     # heading, and WiFi says nothing about headings: the position is known, the heading is
     # not, and the robot has moved 1.6 m (past converged_heading_after_m). So `converged`
     # must stay off. With a known heading the same run is converged (the control).
-    opts: dict[str, Any] = dict(
-        converged_radius_m=0.5, converged_weight=0.9, converged_heading_after_m=0.5
-    )
+    # The radius is the default (3 x spacing, a 95 % ellipse with the map term): the
+    # heading rule, not the radius, is what must keep the flag off here.
+    opts: dict[str, Any] = dict(converged_weight=0.9, converged_heading_after_m=0.5)
     x, y = PAPER_ROBOT_XY_M
     unknown = ParticleFilter(world_map(), 2000, seed=6, paper=paper, **opts)
     unknown.reset_gaussian(x, y, 0.0, np.diag([0.01, 0.01, 1e4]))  # headings ~ uniform

@@ -1,0 +1,172 @@
+"""The filter's recovery stage: sensor resetting when the belief explains the scans badly.
+
+[P] pure: randomness from the caller's ``numpy.random.Generator``, no clock.
+
+Each update the filter hands over the log-likelihood of the scan at the map's probe
+landmarks, the belief's log evidence and how far the odometry moved since the last scan.
+The test statistic is the *gap*: the best probe's log-likelihood of the recent scans minus
+the belief's (nats, tempered), each earlier scan discounted by ``memory`` per scan and by
+``memory`` again per landmark spacing travelled (a scan taken elsewhere says little about
+a landmark here). A correct belief has a gap too (real scans fit no landmark exactly, the
+best of many landmarks wins by chance, the robot is between landmarks), of a size that
+depends on the building, so the trigger is calibrated against the gaps this filter has seen,
+as augmented MCL compares short- and long-term averages of the measurement likelihood:
+
+* for the first ``prior_scans`` scans after a reset the reference is the prior: mean 0 (a
+  correct belief explains the scans about as well as the best landmark), standard
+  deviation ``gap_floor``; a wrong lock during global localisation is judged against it;
+* then a running mean and standard deviation of the gap (a plain mean at first, an EMA of
+  rate ``slow_rate`` later); a gap beyond ``mean + gap_lo * std`` moves the mean as if it
+  were that value and leaves the spread alone, so one bad scan teaches little and a lost
+  spell is learnt as normal only slowly (about 1 / (slow_rate * gap_lo) scans per
+  standard deviation);
+* ``z = (gap - mean) / max(std, gap_floor)``: from ``z = gap_lo`` to ``gap_hi`` the
+  injected fraction rises linearly to ``max_fraction``.
+
+:meth:`Recovery.inject` replaces that many particles (at fixed random slots) by draws
+around probe landmarks in proportion to their likelihood of the recent scans, keeping their
+headings. All buffers are allocated in ``__init__``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from haskond.resample import Resampler
+
+F32 = np.float32
+
+
+class Recovery:
+    """Sensor resetting around the probe landmarks, triggered by a calibrated gap test.
+
+    Args:
+        n: particles.
+        probe_xy_m: ``(P, 2)`` positions of the probe landmarks (m).
+        spacing_m: the map's median landmark spacing; injected particles are spread with
+            a 1-sigma of half of it (at least 5 cm).
+        rng: draws the fixed injection slots at construction.
+        enabled: False for ``recovery="off"``.
+        gap_lo, gap_hi: the calibrated statistic ``z`` (in standard deviations of the gap)
+            where injection starts and saturates.
+        max_fraction: the largest injected fraction of ``n``.
+        memory: discount of earlier scans, per scan and per landmark spacing travelled.
+        slow_rate: the smallest learning rate of the gap statistics.
+        gap_floor: the smallest standard deviation of the gap (nats), also the prior's.
+        prior_scans: scans after a reset judged against the prior before learning starts.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        probe_xy_m: NDArray[np.float64],
+        spacing_m: float,
+        rng: np.random.Generator,
+        *,
+        enabled: bool,
+        gap_lo: float,
+        gap_hi: float,
+        max_fraction: float,
+        memory: float,
+        slow_rate: float = 0.05,
+        gap_floor: float = 0.75,
+        prior_scans: float = 5.0,
+    ) -> None:
+        if not gap_hi > gap_lo:
+            raise ValueError("recovery_gap_hi must exceed recovery_gap_lo")
+        if not 0.0 < slow_rate <= 1.0 or not 0.0 <= memory < 1.0 or not gap_floor > 0.0:
+            raise ValueError("need 0 < slow_rate <= 1, 0 <= memory < 1, gap_floor > 0")
+        self.n = n
+        self.enabled = enabled
+        self.gap_lo, self.gap_hi = gap_lo, gap_hi
+        self.memory = memory
+        self.slow_rate = slow_rate
+        self.gap_floor = gap_floor
+        self.prior_scans = prior_scans
+        n_l = probe_xy_m.shape[0]
+        self._probe_sum = np.zeros(n_l, F32)
+        self._probe_w = np.empty(n_l, F32)
+        self.max_count = int(max_fraction * n)
+        m_inj = max(self.max_count, 1)
+        self._resampler = Resampler(n_l, m_inj, "systematic")
+        self._slots = rng.permutation(n).astype(np.intp)
+        self._pick = rng.permutation(m_inj).astype(np.intp)
+        self._anc = np.empty(m_inj, np.intp)
+        self._inj = np.empty(2 * m_inj, F32)
+        self._noise = np.empty(2 * m_inj, F32)
+        self._lm_x = probe_xy_m[:, 0].astype(F32)
+        self._lm_y = probe_xy_m[:, 1].astype(F32)
+        self.spacing_m = max(spacing_m, 1e-3)
+        self._sigma = F32(max(spacing_m / 2.0, 0.05))
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the accumulated evidence and the gap statistics (after a reset)."""
+        self._probe_sum.fill(0.0)
+        self._evidence_sum = 0.0
+        self.scans = 0
+        self.gap = 0.0  # the last scan's gap (nats)
+        self.fast = 0.0
+        self.mean = 0.0
+        self.var = self.gap_floor**2
+        self.z = 0.0  # the last scan's calibrated statistic
+
+    def count(self, probe_ll: NDArray[np.float32], log_evidence: float, moved_m: float) -> int:
+        """How many particles to re-seed, given this scan's (tempered) log-likelihood at
+        the probes, the belief's log evidence for it and the distance (m) the odometry
+        moved since the previous scan. No allocation."""
+        if not self.enabled or self.max_count == 0:
+            return 0
+        # earlier scans were taken elsewhere once the robot moves: discount them per
+        # landmark spacing travelled, on top of the per-scan memory
+        keep = self.memory ** (1.0 + moved_m / self.spacing_m)
+        acc = self._probe_sum
+        np.multiply(acc, float(keep), out=acc)
+        np.add(acc, probe_ll, out=acc)
+        self._evidence_sum = keep * self._evidence_sum + log_evidence
+        best = float(np.maximum.reduce(acc))
+        self.gap = g = best - self._evidence_sum
+        std = max(math.sqrt(self.var), self.gap_floor)
+        self.z = z = (g - self.mean) / std
+        # slow statistics: the prior for the first prior_scans scans after a reset (the
+        # belief is still forming), then a running mean and an EMA, robust to lost spells
+        self.scans += 1
+        learnt = self.scans - self.prior_scans
+        if learnt > 0:
+            rate = max(self.slow_rate, 1.0 / (learnt + 1.0))
+            d = g - self.mean
+            if d > self.gap_lo * std:  # an outlier: the mean creeps, the spread is kept
+                self.mean += rate * self.gap_lo * std
+            else:
+                self.mean += rate * d
+                self.var += rate * ((1.0 - rate) * d * d - self.var)
+        frac = (z - self.gap_lo) / (self.gap_hi - self.gap_lo)
+        count = int(min(1.0, frac) * self.max_count) if frac > 0.0 else 0
+        if count:
+            pw = self._probe_w
+            np.subtract(acc, best, out=pw)
+            np.exp(pw, out=pw)
+        return count
+
+    def inject(self, state: NDArray[np.float32], count: int, rng: np.random.Generator) -> None:
+        """Move ``count`` (from :meth:`count`) particles of ``state`` (rows x, y, theta) to
+        draws around the probe landmarks weighted by the accumulated likelihood. They keep
+        their headings: a moving robot's heading comes from odometry, and the belief's
+        heading distribution is a better proposal than a uniform one (a stationary robot
+        does not care). Positions are not clamped. No allocation."""
+        anc_all = self._resampler.draw(self._probe_w, rng)
+        anc = self._anc[:count]
+        anc_all.take(self._pick[:count], out=anc, mode="clip")
+        inj = self._inj[: 2 * count].reshape(2, count)
+        noise = self._noise[: 2 * count].reshape(2, count)
+        rng.standard_normal(out=noise, dtype=F32)
+        self._lm_x.take(anc, out=inj[0], mode="clip")
+        self._lm_y.take(anc, out=inj[1], mode="clip")
+        noise *= self._sigma
+        inj += noise
+        slots = self._slots[:count]
+        for r in range(2):
+            state[r][slots] = inj[r]
