@@ -28,9 +28,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from haskond.scanner import ScanError, Scanner
+from haskond.service import Notifier
 from haskond.wifi import Scan
 from sensdug.config import SensdugConfig, parse_host_port
-from sensdug.notify import Notifier
 from sensdug.outbox import Outbox
 from sensdug.protocol import (
     DO_NOT_RESEND,
@@ -215,12 +215,12 @@ class Agent:
         and the sender runs; WATCHDOG=1 after each loop that made progress."""
         self.start_sender()
         self._notifier.ready(f"node {self.node}, {len(self.outbox)} queued")
+        ping_s = self._notifier.watchdog_period_s()
         next_t = time.monotonic()
         try:
             while not self.stop_event.is_set():
                 self.scan_once()
-                if self._sender is not None and self._sender.is_alive():
-                    self._notifier.watchdog()
+                self._watchdog()
                 self._notifier.status(
                     f"scans {self.stats.scans}, acked {self.stats.acked}, queued "
                     f"{len(self.outbox)}, dropped {self.outbox.stats.dropped_total}"
@@ -230,10 +230,20 @@ class Agent:
                 if delay < 0:  # scans take longer than the interval: no catch-up burst
                     next_t = time.monotonic()
                     delay = 0.0
-                self.stop_event.wait(delay)
+                # a scan interval longer than the watchdog period: keep pinging while idle
+                while delay > 0 and not self.stop_event.wait(min(delay, ping_s or delay)):
+                    if ping_s:
+                        self._watchdog()
+                    delay = next_t - time.monotonic()
         finally:
             self._notifier.stopping()
             self.stop()
+
+    def _watchdog(self) -> None:
+        """WATCHDOG=1 only while the agent progresses: the scan loop runs (this is it) and
+        the sender thread is alive."""
+        if self._sender is not None and self._sender.is_alive():
+            self._notifier.watchdog()
 
     def survey(self, n_scans: int, pos: Position, drain_timeout_s: float = 300.0) -> bool:
         """Queue ``n_scans`` scans tagged ``pos`` (failed scans are retried), then wait

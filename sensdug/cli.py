@@ -26,12 +26,18 @@ __all__ = ["konsens_main", "konsens_parser", "sensdug_main", "sensdug_parser"]
 log = logging.getLogger("sensdug.cli")
 
 
-def _setup_logging(level: str) -> None:
+def _setup_logging(level: str, identifier: str) -> None:
+    """stderr, or journald under systemd: the same :func:`haskond.service.setup_logging`
+    as haskond."""
+    from haskond.service import setup_logging
+
+    value = getattr(logging, level.upper(), logging.INFO)
     logging.basicConfig(
-        level=getattr(logging, level.upper(), logging.INFO),
+        level=value,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    setup_logging(identifier, value)
 
 
 def _read_config(path: str | None) -> str:
@@ -47,9 +53,9 @@ def _read_config(path: str | None) -> str:
 
 
 def _konsens_serve(args: argparse.Namespace) -> int:
+    from haskond.service import Notifier
     from sensdug.config import parse_konsens_config
     from sensdug.konsens import Konsens
-    from sensdug.notify import Notifier
 
     cfg = parse_konsens_config(
         _read_config(args.config),
@@ -69,12 +75,12 @@ def _konsens_serve(args: argparse.Namespace) -> int:
             log.warning("serving without MongoDB for now: answering db_unavailable")
         print(f"konsens: listening on {cfg.listen.rpartition(':')[0]}:{server.port}", flush=True)
         notifier.ready(f"listening on port {server.port}")
-        period = notifier.watchdog_period_s
+        ping_s = notifier.watchdog_period_s()  # half of WatchdogSec, or None
         try:
             while not stop.is_set():
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), period / 2 if period else 30.0)
-                if period:
+                    await asyncio.wait_for(stop.wait(), ping_s or 30.0)
+                if ping_s:
                     notifier.watchdog()  # the event loop is alive: it ran this
                 st = server.stats
                 notifier.status(f"conns {st.active}, stored {st.stored}, dups {st.duplicates}")
@@ -211,7 +217,7 @@ def sensdug_main(argv: list[str] | None = None) -> int:
 
 def _dispatch(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str) -> int:
     args = parser.parse_args(argv)
-    _setup_logging(args.log_level)
+    _setup_logging(args.log_level, prog)
     try:
         return int(args.func(args))
     except ConfigError as err:

@@ -17,10 +17,8 @@ import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -29,6 +27,7 @@ import jsonschema
 import numpy as np
 import pytest
 from realparts_mqtt import Subscriber, mosquitto  # noqa: F401 - fixture
+from realparts_notify import NotifySocket
 
 from bench.livesim import (
     Mosquitto,
@@ -48,38 +47,6 @@ SCHEMAS = ROOT / "docs" / "schemas"
 HASKOND = [sys.executable, "-m", "haskond"]
 CONVERGED_ERROR_M = 1.0  # the paper world's landmarks are 1.2 m apart; see docs/daemon.md
 pytestmark = pytest.mark.timeout(150)
-
-
-class NotifySocket:
-    """An AF_UNIX datagram socket as systemd's NOTIFY_SOCKET; keeps every datagram."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(path))
-        self.sock.settimeout(0.2)
-        self.messages: list[str] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, daemon=True)
-        self._thread.start()
-
-    def _loop(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(65536)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            self.messages.append(data.decode())
-
-    def fields(self) -> list[str]:
-        return [f for m in list(self.messages) for f in m.split("\n")]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(1.0)
-        self.sock.close()
 
 
 def schema(name: str) -> dict[str, Any]:

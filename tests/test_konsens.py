@@ -29,6 +29,7 @@ from realparts_konsens import (
     wifi_doc,
 )
 from realparts_mongo import MongoServer
+from realparts_notify import NotifySocket
 
 from haskond.errors import ConfigError
 from sensdug.config import parse_konsens_config
@@ -415,24 +416,35 @@ def test_busy_when_the_pending_batch_is_full(mongo_server: MongoServer, mongo_db
 def test_konsens_serve_cli(mongo_server: MongoServer, mongo_db: str, tmp_path: Path) -> None:
     conf = tmp_path / "konsens.toml"
     conf.write_text('[konsens]\nlisten = "127.0.0.1:9"\nmax_connections = 8\n')
+    notify = NotifySocket(tmp_path / "notify.sock")  # systemd's, bound by the test
+    env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), WATCHDOG_USEC="400000")
     proc = subprocess.Popen(
         [*KONSENS,
          "serve", "--config", str(conf), "--listen", "127.0.0.1:0", "--mongo", mongo_server.uri,
          "--db", mongo_db],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )  # fmt: skip
     try:
         assert proc.stdout is not None
         first = proc.stdout.readline()
         assert first.startswith("konsens: listening on 127.0.0.1:"), first
         port = int(first.rsplit(":", 1)[1])
+        wait_for(lambda: "READY=1" in notify.fields(), what="READY=1")
+        assert f"STATUS=listening on port {port}" in notify.fields()
         c = LineClient(port)
         assert c.exchange(wifi_doc("cli-1")) == {"ack": "cli-1", "ok": True}
         c.close()
+        wait_for(lambda: "WATCHDOG=1" in notify.fields(), what="WATCHDOG=1")
+        wait_for(
+            lambda: any(f.startswith("STATUS=conns ") and "stored 1" in f for f in notify.fields()),
+            what="STATUS with the stored count",
+        )
     finally:
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=30)
+        notify.close()
     assert proc.returncode == 0, err
+    assert notify.fields()[-1] == "STOPPING=1"
     assert "KONSENS stopped" in err
     assert [d["_id"] for d in docs(mongo_server, mongo_db)] == ["cli-1"]
 

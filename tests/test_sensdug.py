@@ -22,6 +22,7 @@ from typing import Any
 import pytest
 from realparts_konsens import client_context, konsens_config, make_cert, wait_for
 from realparts_mongo import MongoServer, free_port
+from realparts_notify import NotifySocket
 from test_scanner import SIX, FakeIw
 
 from haskond.errors import ConfigError
@@ -29,7 +30,6 @@ from haskond.wifi import BSS, Scan
 from sensdug.agent import Agent, Backoff, message_from_scan
 from sensdug.config import SensdugConfig, parse_sensdug_config
 from sensdug.konsens import KonsensInThread
-from sensdug.notify import Notifier
 from sensdug.outbox import Outbox
 from sensdug.protocol import NodeMessage, Position, Reading
 from sensdug.store import COLLECTIONS
@@ -441,36 +441,6 @@ def test_rejected_messages_are_dropped_and_counted(
     assert stored_ids(mongo_server, mongo_db) == []
 
 
-def test_sd_notify_ready_and_watchdog(
-    fake_iw: FakeIw, mongo_server: MongoServer, mongo_db: str, tmp_path: Path
-) -> None:
-    sock_path = str(tmp_path / "notify.sock")
-    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
-        s.bind(sock_path)
-        s.settimeout(30)
-        notifier = Notifier({"NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "2000000"})
-        assert notifier.watchdog_period_s == 2.0
-        with KonsensInThread(konsens_config(mongo_server, mongo_db)) as k:
-            agent = Agent(agent_config(tmp_path, k.port), notifier=notifier, rng=random.Random(7))
-            r = Running(agent)
-            try:
-                got: list[str] = []
-                while not ("WATCHDOG=1" in got and any(g.startswith("READY=1") for g in got)):
-                    got.append(s.recv(4096).decode())
-                assert got[0].startswith("READY=1\nSTATUS=node n1")
-            finally:
-                r.stop()
-                agent.outbox.close()
-        msgs = []
-        s.settimeout(0.5)
-        try:
-            while True:
-                msgs.append(s.recv(4096).decode())
-        except TimeoutError:
-            pass
-        assert "STOPPING=1" in msgs
-
-
 def test_survey_cli_tags_every_scan(
     fake_iw: FakeIw, mongo_server: MongoServer, mongo_db: str, tmp_path: Path
 ) -> None:
@@ -543,19 +513,31 @@ def test_unit_files_verify(unit: str, tmp_path: Path) -> None:
 def test_sensdug_run_cli_until_sigterm(
     fake_iw: FakeIw, mongo_server: MongoServer, mongo_db: str, tmp_path: Path
 ) -> None:
+    """The real process under a test-bound NOTIFY_SOCKET (haskond.service's Notifier, as
+    haskond): READY=1 with the node's STATUS, WATCHDOG=1 while it works, STOPPING=1."""
     state = tmp_path / "state"
+    notify = NotifySocket(tmp_path / "notify.sock")
+    env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), WATCHDOG_USEC="1000000")
     with KonsensInThread(konsens_config(mongo_server, mongo_db)) as k:
         proc = subprocess.Popen(
             [*SENSDUG, "run", "--konsens", f"127.0.0.1:{k.port}", "--node", "cli-node",
              "--iface", "wlan0", "--interval", "0.02", "--state-dir", str(state)],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
         )  # fmt: skip
         try:
             wait_for(lambda: len(stored_ids(mongo_server, mongo_db)) >= 5, what="5 stored")
+            wait_for(lambda: "WATCHDOG=1" in notify.fields(), what="WATCHDOG=1")
         finally:
             proc.send_signal(signal.SIGTERM)
             _, err = proc.communicate(timeout=60)
+            notify.close()
         assert proc.returncode == 0, err
+        fields = notify.fields()
+        ready = fields.index("READY=1")
+        assert fields[ready + 1].startswith("STATUS=node cli-node"), fields[:3]
+        assert "WATCHDOG=1" in fields[ready:]
+        assert any(f.startswith("STATUS=scans ") for f in fields)
+        assert fields[-1] == "STOPPING=1"
         # what was still unacknowledged at the stop goes with the next start
         drain(Agent(agent_config(tmp_path, k.port, node="cli-node", state_dir=str(state))))
         ids = stored_ids(mongo_server, mongo_db)
