@@ -6,6 +6,7 @@
 * the scanner thread runs ``iw`` (:meth:`~haskond.scanner.Scanner.capture`) every
   ``wifi.scan_interval_s`` and puts the raw ``IwText`` on the queue;
 * paho's network thread hands ``initialpose`` messages to the queue;
+* a map loader thread per reload (SIGHUP, retry) loads the map off the loop;
 * the core loop (the caller's thread, :meth:`Daemon.run`) takes items in order, records the
   events (``--record``), feeds them to :class:`~haskond.core.Localizer`, publishes poses,
   keeps the retained status, persists the pose, reloads on SIGHUP and pings the watchdog.
@@ -89,6 +90,15 @@ def load_map(cfg: Config) -> RadioMap:
         m.mongo_uri, m.mongo_db, floor=m.floor, map_id=m.map_id or None, min_samples=m.min_samples
     )
     return radio_map
+
+
+def map_source(cfg: Config) -> str:
+    """The configured map source for logs: the file, or the MongoDB URI without password."""
+    if cfg.map.file:
+        return cfg.map.file
+    from haskond.mapstore import redact_uri  # type: ignore[import-not-found]
+
+    return f"{redact_uri(cfg.map.mongo_uri)} {cfg.map.mongo_db}"
 
 
 def map_hash(radio_map: RadioMap) -> str:
@@ -328,6 +338,64 @@ class _ScanThread:
             self._stop.wait(next_t - now)
 
 
+@dataclass(frozen=True, slots=True)
+class _MapResult:
+    """A finished map load: the map, or the error that kept it out."""
+
+    radio_map: RadioMap | None
+    error: Exception | None
+
+
+class _MapLoader:
+    """Loads the radio map off the core loop: a MongoDB source may take its server-selection
+    timeout (5 s) to fail, and the loop must keep localising meanwhile.
+
+    One load at a time: :meth:`request` starts one (False while one runs); the loop collects
+    the result with :meth:`take`. A load stuck in pymongo at shutdown is left to die with
+    the process (daemon thread).
+    """
+
+    def __init__(self, load: Callable[[Config], RadioMap] = load_map) -> None:
+        self._load = load
+        self._lock = threading.Lock()
+        self._busy = False
+        self._result: _MapResult | None = None
+
+    @property
+    def busy(self) -> bool:
+        """True while a load runs or its result waits to be taken."""
+        with self._lock:
+            return self._busy
+
+    def request(self, cfg: Config) -> bool:
+        """Start loading ``cfg``'s map in a new thread; False when a load is under way."""
+        with self._lock:
+            if self._busy:
+                return False
+            self._busy = True
+        threading.Thread(target=self._run, args=(cfg,), name="map loader", daemon=True).start()
+        return True
+
+    def take(self) -> _MapResult | None:
+        """The finished load's result (once), or None."""
+        with self._lock:
+            result, self._result = self._result, None
+            if result is not None:
+                self._busy = False
+            return result
+
+    def _run(self, cfg: Config) -> None:
+        try:
+            result = _MapResult(self._load(cfg), None)
+        except (HaskondError, RadioMapError, OSError, ImportError) as err:
+            result = _MapResult(None, err)
+        except Exception as err:  # a bug here must not leave the loader busy forever
+            log.exception("map loader error")
+            result = _MapResult(None, err)
+        with self._lock:
+            self._result = result
+
+
 class StateWriter:
     """Writes the persisted pose in its own thread (newest wins), then trims the heap.
 
@@ -419,7 +487,10 @@ class Daemon:
         self.localizer: Localizer | None = None
         self.map_hash = ""
         self.map_state = "ok"
+        self.map_size = (0, 0)  # landmarks, APs of the map in use
         self._map_retry_at: float | None = None
+        self._map_loader = _MapLoader()
+        self._reload_pending = False  # a SIGHUP's load runs: READY=1 follows its result
         self.reader: SerialReader | None = None
         self.scan_thread: _ScanThread | None = None
         self.link: MqttLink | None = None
@@ -499,9 +570,10 @@ class Daemon:
         self.offset_s = self._wall() - self._clock()
         radio_map = load_map(cfg)  # errors end the start-up: nothing to localise against
         self.map_hash = map_hash(radio_map)
+        self.map_size = (radio_map.n_landmarks, radio_map.n_aps)
         log.info(
             "radio map %s: %d landmarks, %d APs, hash %s",
-            cfg.map.file or cfg.map.mongo_uri,
+            map_source(cfg),
             radio_map.n_landmarks,
             radio_map.n_aps,
             self.map_hash,
@@ -776,7 +848,11 @@ class Daemon:
             self._reload.clear()
             self._do_reload()
         elif self._map_retry_at is not None and now >= self._map_retry_at:
-            self._reload_map(retry=True)
+            self._map_retry_at = None
+            self._map_loader.request(self.cfg)
+        result = self._map_loader.take()
+        if result is not None:
+            self._apply_map(result)
         link = self.link
         assert link is not None
         if link.service() or (link.connected and now >= self._next_status):
@@ -821,6 +897,8 @@ class Daemon:
         return {
             "version": __version__,
             "map_hash": self.map_hash,
+            "map_landmarks": self.map_size[0],
+            "map_aps": self.map_size[1],
             "n_particles": loc.filter.n,
             "ess": loc.filter.ess,
             "pose_rate_hz": self._pose_rate_hz(now),
@@ -929,41 +1007,58 @@ class Daemon:
                 log=new.log,
             )
             logging.getLogger("haskond").setLevel(new.log.level.upper())
-        self._reload_map(retry=False)
-        self.notifier.ready(self._status_line())
+        self._reload_pending = True
+        self._map_retry_at = None
+        if not self._map_loader.request(self.cfg):
+            log.info("reload: a map load is under way; its result answers this SIGHUP")
 
-    def _reload_map(self, *, retry: bool) -> None:
+    def _apply_map(self, result: _MapResult) -> None:
+        """Swap in a loaded map (the pose kept), or keep the old one and retry later."""
         loc = self.localizer
         assert loc is not None
         try:
-            radio_map = load_map(self.cfg)
-        except (HaskondError, RadioMapError, OSError, ImportError) as err:
-            self.stats.map_reload_failures += 1
-            self._map_retry_at = self._clock() + self.cfg.map.reload_retry_s
-            if self.map_state == "ok":
-                log.error(
-                    "map reload failed (keeping the current map, retrying every %g s): %s",
-                    self.cfg.map.reload_retry_s,
-                    err,
-                )
-            self.map_state = "reload_failed"
-            return
+            if result.radio_map is None:
+                self._map_failed(result.error)
+            else:
+                self._map_loaded(loc, result.radio_map)
+        finally:
+            if self._reload_pending:
+                self._reload_pending = False
+                self.notifier.ready(self._status_line())  # ends the RELOADING=1
+
+    def _map_failed(self, err: Exception | None) -> None:
+        self.stats.map_reload_failures += 1
+        self._map_retry_at = self._clock() + self.cfg.map.reload_retry_s
+        if self.map_state == "ok":
+            log.error(
+                "map reload from %s failed (keeping the current map, retrying every %g s): %s",
+                map_source(self.cfg),
+                self.cfg.map.reload_retry_s,
+                err,
+            )
+        self.map_state = "reload_failed"
+
+    def _map_loaded(self, loc: Localizer, radio_map: RadioMap) -> None:
         if self.map_state != "ok":
             log.warning("map reload works again")
         self.map_state = "ok"
-        self._map_retry_at = None
         new_hash = map_hash(radio_map)
         if new_hash == self.map_hash:
             log.info("map unchanged (hash %s)", new_hash)
             return
         loc.set_map(radio_map)
+        self.map_size = (radio_map.n_landmarks, radio_map.n_aps)
         del radio_map
         release_memory()
         self.map_hash = new_hash
         self.stats.map_reloads += 1
         self._last_converged = None  # a pose on the old map must not be saved as on the new
         self._rebase()
-        log.warning("radio map reloaded: hash %s, pose kept", new_hash)
+        log.warning(
+            "radio map reloaded: %d landmarks, %d APs, hash %s, pose kept",
+            *self.map_size,
+            new_hash,
+        )
 
     # -- shutdown ---------------------------------------------------------------------------
 

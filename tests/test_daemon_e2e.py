@@ -26,6 +26,7 @@ from typing import Any
 import jsonschema
 import numpy as np
 import pytest
+from realparts_mongo import MongoServer, own_mongo_server  # noqa: F401 - fixture
 from realparts_mqtt import Subscriber, mosquitto  # noqa: F401 - fixture
 from realparts_notify import NotifySocket
 
@@ -41,6 +42,8 @@ from bench.livesim import (
 from haskond.core import Localizer
 from haskond.radiomap import RadioMap
 from haskond.sessionlog import read_session
+from sensdug.protocol import NodeMessage, Position, Reading
+from sensdug.store import COLLECTIONS, to_document
 
 ROOT = Path(__file__).resolve().parent.parent
 SCHEMAS = ROOT / "docs" / "schemas"
@@ -53,7 +56,7 @@ def schema(name: str) -> dict[str, Any]:
     return json.loads((SCHEMAS / name).read_text())
 
 
-def write_config(work: Path, dsk_link: Path, map_path: Path, **extra: str) -> Path:
+def write_config(work: Path, dsk_link: Path, map_toml: str) -> Path:
     path = work / "haskond.toml"
     path.write_text(
         f"""
@@ -69,8 +72,7 @@ iface = "wlan0"
 scan_interval_s = 0.5
 
 [map]
-file = "{map_path}"
-reload_retry_s = 0.3
+{map_toml}
 
 [filter]
 particles = 1000
@@ -93,7 +95,10 @@ persist_interval_s = 0.5
 
 
 class Harness:
-    def __init__(self, work: Path, broker: Mosquitto) -> None:
+    """The live run's real parts; ``map_toml``: the ``[map]`` keys (default: the world's
+    map as a JSON file, ``map_path``)."""
+
+    def __init__(self, work: Path, broker: Mosquitto, map_toml: str | None = None) -> None:
         self.work = work
         self.broker = broker
         self.run = simulate_laps(300.0)
@@ -104,7 +109,9 @@ class Harness:
         self.env = dict(os.environ, **install_fake_iw(self.iw_dir, self.run, self.t0))
         self.map_path = work / "map.json"
         world_map().save(self.map_path)
-        self.config = write_config(work, work / "dsk", self.map_path)
+        if map_toml is None:
+            map_toml = f'file = "{self.map_path}"\nreload_retry_s = 0.3'
+        self.config = write_config(work, work / "dsk", map_toml)
         self.dsk.start(self.t0)
         self.sub = Subscriber(broker.port, ["rfkon/e2e/#"])
         self.procs: list[subprocess.Popen[bytes]] = []
@@ -339,3 +346,102 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         h.close()
         notify.close()
         shutil.rmtree(tmp_path / "broker", ignore_errors=True)
+
+
+# --------------------------------------------------------------------------- MongoDB map
+
+HELD_OUT = 40  # the world's centre landmark (4.8, 4.8): surveyed only during the run
+
+
+def survey_documents(radio_map: RadioMap, landmarks: list[int], tag: str) -> list[dict[str, Any]]:
+    """Stored KONSENS documents (``sensdug.store.to_document``) of a survey of ``landmarks``:
+    two scans each, at the map's mean ± its std, so the built map is the world's."""
+    assert radio_map.std is not None
+    rss, std = np.asarray(radio_map.rss), np.asarray(radio_map.std)
+    docs = []
+    for i in landmarks:
+        x, y = (float(v) for v in radio_map.positions[i])
+        for k, sign in enumerate((-1.0, 1.0)):
+            readings = tuple(
+                Reading(b, float(rss[i, j] + sign * std[i, j]), 2412, "lab")
+                for j, b in enumerate(radio_map.bssids)
+                if np.isfinite(rss[i, j])
+            )
+            msg = NodeMessage(
+                f"{tag}-{i}-{k}", "survey", "wifi", 1000.0 + i, readings, Position(x, y, 0, "lab")
+            )
+            docs.append(to_document(msg, received_t=1000.5 + i))
+    return docs
+
+
+def test_live_daemon_mongo_map_source(
+    tmp_path: Path,
+    mosquitto: Mosquitto,  # noqa: F811
+    own_mongo_server: MongoServer,  # noqa: F811
+) -> None:
+    """``map.mongo_uri``: the daemon starts from KONSENS' MongoDB; SIGHUP after a new
+    position was surveyed swaps in the map with the new landmark, keeping the pose; MongoDB
+    down at SIGHUP keeps the old map (logged once, in the status, poses go on); a later
+    SIGHUP with MongoDB back recovers."""
+    world = world_map()
+    coll = own_mongo_server.client()["rfkon"][COLLECTIONS["wifi"]]
+    others = [i for i in range(world.n_landmarks) if i != HELD_OUT]
+    coll.insert_many(survey_documents(world, others, "first"))
+    uri = own_mongo_server.uri.rstrip("/") + "/?serverSelectionTimeoutMS=1000"
+    # no timed retries: only SIGHUP reloads, so the recovery below is the SIGHUP's
+    map_toml = f'mongo_uri = "{uri}"\nmongo_db = "rfkon"\nmap_id = "lab"\nreload_retry_s = 600'
+    h = Harness(tmp_path, mosquitto, map_toml)
+    notify = NotifySocket(tmp_path / "notify.sock")
+    try:
+        proc = h.start_daemon(notify)
+        h.sub.wait_for(lambda: "READY=1" in notify.fields(), "READY=1")
+        first = h.wait_status(lambda s: s["map_landmarks"] == 80, "started from the Mongo map")
+        assert first["map_aps"] == 5 and first["inputs"]["map"] == "ok"
+        h.sub.wait_for(lambda: len(h.poses()) >= 5, "poses")
+
+        # a new position surveyed; SIGHUP: the map with it swapped in, the pose kept
+        coll.insert_many(survey_documents(world, [HELD_OUT], "second"))
+        stamp_swap = time.time()
+        n_status, n_pose = len(h.statuses()), len(h.poses())
+        proc.send_signal(signal.SIGHUP)
+        swapped = h.wait_status(lambda s: s["counters"]["map_reloads"] == 1, "swap", n_status)
+        assert swapped["map_landmarks"] == 81 and swapped["map_hash"] != first["map_hash"]
+        moved = h.poses()
+        k = next(
+            i
+            for i in range(max(n_pose, 1), len(moved))
+            if moved[i]["stamp"] > stamp_swap
+            and moved[i]["source"] == "filter"
+            and moved[i]["matched_aps"] == 0
+        )
+        before, after = moved[k - 1], moved[k]
+        assert math.hypot(after["x"] - before["x"], after["y"] - before["y"]) < 0.5
+
+        # MongoDB down at SIGHUP (twice): the old map kept, logged once, shown; poses go on
+        own_mongo_server.stop()
+        for n in (1, 2):
+            n_status = len(h.statuses())
+            proc.send_signal(signal.SIGHUP)
+            down = h.wait_status(
+                lambda s, n=n: s["counters"]["map_reload_failures"] == n, "reload failed", n_status
+            )
+            assert down["inputs"]["map"] == "reload_failed"
+            assert down["map_landmarks"] == 81 and down["map_hash"] == swapped["map_hash"]
+        n_pose = len(h.poses())
+        h.sub.wait_for(lambda: len(h.poses()) >= n_pose + 3, "poses while MongoDB is down")
+
+        # MongoDB back; the next SIGHUP recovers (same content: no swap)
+        own_mongo_server.start()
+        n_status = len(h.statuses())
+        proc.send_signal(signal.SIGHUP)
+        back = h.wait_status(lambda s: s["inputs"]["map"] == "ok", "map back", n_status)
+        assert back["counters"]["map_reloads"] == 1 and back["map_landmarks"] == 81
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        log_text = (tmp_path / "daemon0.log").read_text()
+        assert log_text.count("map reload from") == 1, log_text
+        assert "map reload works again" in log_text
+    finally:
+        coll.database.client.close()
+        h.close()
+        notify.close()
