@@ -157,6 +157,19 @@ def _add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         action="store_true",
         help="print the summary on stdout (when --out is a file) instead of stderr",
     )
+    r.add_argument(
+        "--lag-compensation",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="apply a scan at the time its readings were taken (filter.lag_compensation; "
+        "default on)",
+    )
+    r.add_argument(
+        "--skip-stale",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="skip readings and scans already used (filter.skip_stale; default on)",
+    )
     r.set_defaults(func=_cmd_replay)
 
 
@@ -181,7 +194,12 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             else:
                 out = stack.enter_context(open(args.out, "w", encoding="utf-8"))
             localizer = Localizer(
-                radio_map, session.header.robot, n_particles=args.particles, seed=args.seed
+                radio_map,
+                session.header.robot,
+                n_particles=args.particles,
+                seed=args.seed,
+                lag_compensation=args.lag_compensation,
+                skip_stale=args.skip_stale,
             )
             events = pace(session, args.speed, sleep=time.sleep, clock=time.monotonic)
             for rec in localizer.run(events):

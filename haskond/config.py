@@ -82,12 +82,15 @@ class MapConfig:
 
 @dataclass(frozen=True, slots=True)
 class FilterConfig:
-    """``[filter]``: particle count, seed, preset, and ``[filter.options]`` overrides."""
+    """``[filter]``: particle count, seed, preset, the core's scan handling
+    (``lag_compensation``, ``skip_stale``), and ``[filter.options]`` overrides."""
 
     particles: int = 1000
     seed: int = 0
     paper: bool = False
     publish: Literal["scan", "predict"] = "predict"
+    lag_compensation: bool = True  # apply a scan at the time its readings were taken
+    skip_stale: bool = True  # skip readings and scans already used (docs/replay.md)
     options: Mapping[str, Any] = field(default_factory=dict)
 
     def filter_options(self) -> dict[str, Any]:

@@ -586,6 +586,8 @@ class Daemon:
             filter_options=cfg.filter.filter_options(),
             max_scan_age_ms=cfg.wifi.max_scan_age_ms or None,
             publish=cfg.filter.publish,
+            lag_compensation=cfg.filter.lag_compensation,
+            skip_stale=cfg.filter.skip_stale,
         )
         self._restore_pose()
         release_memory()
@@ -626,6 +628,8 @@ class Daemon:
             "seed": cfg.filter.seed,
             "filter_options": {k: v for k, v in cfg.filter.filter_options().items()},
             "publish": cfg.filter.publish,
+            "lag_compensation": cfg.filter.lag_compensation,
+            "skip_stale": cfg.filter.skip_stale,
             "max_scan_age_ms": cfg.wifi.max_scan_age_ms or None,
             "started_from": self.started_from,
         }

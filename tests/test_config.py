@@ -147,3 +147,18 @@ def test_config_check_command(tmp_path: Path) -> None:
     no = subprocess.run([*run, str(bad)], capture_output=True, text=True, check=False)
     assert no.returncode == 2
     assert "mqtt.qos: 5 is not one of 0, 1, 2" in no.stderr
+
+
+def test_scan_handling_keys() -> None:
+    """``filter.lag_compensation`` / ``filter.skip_stale``: on by default, off from the file
+    or the environment, anything but a boolean refused naming the key."""
+    assert (
+        parse_config(MINIMAL).filter.lag_compensation,
+        parse_config(MINIMAL).filter.skip_stale,
+    ) == (True, True)
+    cfg = parse_config(MINIMAL + "[filter]\nlag_compensation = false\n")
+    assert (cfg.filter.lag_compensation, cfg.filter.skip_stale) == (False, True)
+    cfg = parse_config(MINIMAL, {"HASKOND_FILTER_SKIP_STALE": "off"})
+    assert (cfg.filter.lag_compensation, cfg.filter.skip_stale) == (True, False)
+    with pytest.raises(ConfigError, match=r"filter\.skip_stale: 1 is not true or false"):
+        parse_config(MINIMAL + "[filter]\nskip_stale = 1\n")

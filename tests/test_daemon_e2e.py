@@ -172,6 +172,8 @@ def replay_records(record: Path, radio_map: RadioMap) -> dict[float, dict[str, A
             filter_options=meta["filter_options"],
             max_scan_age_ms=meta["max_scan_age_ms"],
             publish=meta["publish"],
+            lag_compensation=meta["lag_compensation"],
+            skip_stale=meta["skip_stale"],
         )
         offset = meta["wall_minus_monotonic_s"]
         return {r.t_s + offset: r.pose.to_dict() for r in loc.run(session)}

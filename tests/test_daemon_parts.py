@@ -183,6 +183,7 @@ file = "{map_path}"
 [filter]
 particles = 300
 publish = "predict"
+skip_stale = false
 [mqtt]
 url = "mqtt://127.0.0.1:{port}"
 status_interval_s = 0.2
@@ -213,6 +214,8 @@ def test_broker_down_at_start_and_initial_pose_over_mqtt(tmp_path: Path) -> None
         thread.start()
         # no broker: the core runs (odometry-only predictions every 0.5 m), nothing queues
         wait_for(lambda: daemon.stats.poses >= 2, "poses made while the broker is down")
+        assert daemon.localizer is not None  # [filter] scan handling reaches the core
+        assert (daemon.localizer.skip_stale, daemon.localizer.lag_compensation) == (False, True)
         assert daemon.stats.published == 0
         assert daemon.stats.offline_replaced >= 1  # the newest pose replaced the older one
         broker.start()

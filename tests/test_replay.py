@@ -452,6 +452,34 @@ def test_cli_out_file_and_summary(
     assert dest.read_text(encoding="utf-8") == first
 
 
+def test_cli_scan_handling_flags(
+    short_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--no-lag-compensation applies each scan when iw returned; --no-skip-stale uses a
+    repeated capture again (the default skips and counts it)."""
+    argv = ["replay", "--map", str(MAPS / "paper_synthetic.json"), "--particles", "100"]
+    code, out, _ = _run([*argv, str(short_log)], capsys)
+    assert code == 0 and any(
+        json.loads(x)["t_meas"] != json.loads(x)["t"] for x in out.splitlines()
+    )
+    code, out, _ = _run([*argv, "--no-lag-compensation", str(short_log)], capsys)
+    assert code == 0 and all(
+        json.loads(x)["t_meas"] == json.loads(x)["t"] for x in out.splitlines()
+    )
+    # the second scan of the log replaced by a copy of the first: iw's cache returned again
+    lines = short_log.read_text(encoding="utf-8").splitlines(keepends=True)
+    iw = [i for i, line in enumerate(lines) if '"src":"iw"' in line]
+    first, second = json.loads(lines[iw[0]]), json.loads(lines[iw[1]])
+    lines[iw[1]] = json.dumps({**first, "t": second["t"]}) + "\n"
+    repeated = tmp_path / "repeated.jsonl"
+    repeated.write_text("".join(lines), encoding="utf-8")
+    code, skipped, err = _run([*argv, str(repeated)], capsys)
+    assert code == 0 and "1 stale scans" in err
+    code, used, err = _run([*argv, "--no-skip-stale", str(repeated)], capsys)
+    assert code == 0 and "0 stale scans" in err
+    assert len(used.splitlines()) == len(skipped.splitlines()) + 1
+
+
 def test_cli_missing_map_exits_1(short_log: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, out, err = _run(["replay", str(short_log), "--map", "/nonexistent/map.json"], capsys)
     assert code == 1 and out == ""
