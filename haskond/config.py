@@ -1,7 +1,9 @@
 """The daemon's configuration: TOML text (+ environment + command-line overrides) -> Config.
 
 [P] pure: :func:`parse_config` takes the file's text and an environment mapping; the caller
-(``haskond.cli``) reads the file. Precedence, highest first: command-line overrides
+(``haskond.cli``) reads the file. This module is haskond's schema (sections, ranges,
+whole-config checks); the mechanism is :mod:`haskond.configspec`, shared with sensdug.
+Precedence, highest first: command-line overrides
 (``overrides={"serial.port": ...}``), environment ``HASKOND_<SECTION>_<KEY>`` (e.g.
 ``HASKOND_MQTT_URL``), the TOML file, the documented defaults (``docs/config.md``). Unknown
 sections or keys and bad values raise :class:`~haskond.errors.ConfigError` naming the key
@@ -12,14 +14,13 @@ path and what is allowed. Every key has a default except the radio map source
 from __future__ import annotations
 
 import functools
-import math
 import re
-import tomllib
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
+from haskond.configspec import build_section, coerce, load_toml, merge_sources
 from haskond.errors import ConfigError
 from haskond.odometry import DEFAULT_GEOMETRY, RobotGeometry
 
@@ -245,9 +246,7 @@ def parse_mqtt_url(url: str, key: str = "mqtt.url") -> MqttEndpoint:
     No password in the URL (use ``mqtt.password_file``): one would end up in logs and
     ``ps``. Raises ConfigError naming ``key``.
     """
-    m = re.fullmatch(
-        r"(mqtts?)://(?:([^@/:]+)@)?(\[[0-9A-Fa-f:.]+\]|[^:/@\[\]]+)(?::(\d+))?/?", url
-    )
+    m = _MQTT_URL.fullmatch(url)
     if not m:
         if re.match(r"mqtts?://[^@/]*:[^@/]*@", url):
             raise ConfigError(f"{key}: no password in the URL; use mqtt.password_file")
@@ -260,80 +259,6 @@ def parse_mqtt_url(url: str, key: str = "mqtt.url") -> MqttEndpoint:
     if not 0 < port < 65536:
         raise ConfigError(f"{key}: port {port} is not in 1..65535")
     return MqttEndpoint(tls, host.strip("[]"), port, user or "")
-
-
-def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
-
-
-def _allowed(tp: Any) -> str:
-    """What a value of type ``tp`` may be, for an error message."""
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
-    args = [a for a in typing.get_args(tp) if a is not type(None)]
-    if args:
-        tp = args[0]
-    if origin is tuple:
-        return "an array of numbers"
-    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
-        tp, str(tp)
-    )
-
-
-def _coerce(path: str, tp: Any, value: Any, *, from_text: bool) -> Any:
-    """``value`` checked (and, from env/CLI text, converted) against the annotation ``tp``."""
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        choices = typing.get_args(tp)
-        if value not in choices:
-            raise ConfigError(f"{path}: {value!r} is not {_allowed(tp)}")
-        return value
-    args = typing.get_args(tp)
-    if origin is not None and type(None) in args:  # X | None: TOML has no null; absent = None
-        inner = next(a for a in args if a is not type(None))
-        return _coerce(path, inner, value, from_text=from_text)
-    if origin is tuple:
-        if not isinstance(value, list | tuple) or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in value
-        ):
-            raise ConfigError(f"{path}: {value!r} is not {_allowed(tp)}")
-        if len(args) >= 2 and args[1] is not Ellipsis and len(value) != len(args):
-            raise ConfigError(f"{path}: needs {len(args)} numbers, got {len(value)}")
-        return tuple(float(v) for v in value)
-    if from_text and isinstance(value, str) and tp is not str:
-        value = _from_text(path, tp, value)
-    if tp is bool:
-        ok = isinstance(value, bool)
-    elif tp is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif tp is float:
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        if ok:
-            value = float(value)
-            ok = math.isfinite(value)
-    elif tp is str:
-        ok = isinstance(value, str)
-    else:  # pragma: no cover - only the types above are declared
-        ok = isinstance(value, tp)
-    if not ok:
-        raise ConfigError(f"{path}: {value!r} is not {_allowed(tp)}")
-    return value
-
-
-def _from_text(path: str, tp: Any, text: str) -> Any:
-    t = text.strip()
-    if tp is bool:
-        low = t.lower()
-        if low in ("true", "1", "yes", "on"):
-            return True
-        if low in ("false", "0", "no", "off"):
-            return False
-        raise ConfigError(f"{path}: {text!r} is not true or false")
-    try:
-        return int(t) if tp is int else float(t)
-    except ValueError:
-        raise ConfigError(f"{path}: {text!r} is not {_allowed(tp)}") from None
 
 
 def _check_range(path: str, value: Any) -> None:
@@ -353,48 +278,27 @@ def _option_types() -> dict[str, Any]:
     from haskond.filter import FilterOptions
     from haskond.measurement import MeasurementOptions
 
-    return {**_hints(FilterOptions), **_hints(MeasurementOptions)}
+    return {**typing.get_type_hints(FilterOptions), **typing.get_type_hints(MeasurementOptions)}
 
 
-def _filter_options(table: Any) -> dict[str, Any]:
+def _filter_options(table: Any, path: str = "filter.options") -> dict[str, Any]:
     if not isinstance(table, Mapping):
-        raise ConfigError("filter.options: must be a table")
+        raise ConfigError(f"{path}: must be a table")
     out: dict[str, Any] = {}
     for key, value in table.items():
-        path = f"filter.options.{key}"
+        key_path = f"{path}.{key}"
         tp = _option_types().get(key)
         if tp is None:
             raise ConfigError(
-                f"{path}: unknown option; allowed: {', '.join(sorted(_option_types()))}"
+                f"{key_path}: unknown option; allowed: {', '.join(sorted(_option_types()))}"
             )
         if key == "temper" and value == "auto":
             out[key] = value
             continue
         if key == "temper":
             tp = float
-        out[key] = _coerce(path, tp, value, from_text=False)
+        out[key] = coerce(key_path, tp, value, from_text=False)
     return out
-
-
-def _section(name: str, values: Mapping[str, tuple[Any, str]]) -> Any:
-    """Section ``name`` from ``{key: (value, source)}``; source "file" or where text came from."""
-    cls = _SECTIONS[name]
-    hints = _hints(cls)
-    kwargs: dict[str, Any] = {}
-    for key, (value, source) in values.items():
-        path = f"{name}.{key}"
-        is_options = name == "filter" and key == "options"
-        if key not in hints or (is_options and source != "file"):
-            allowed = ", ".join(f.name for f in fields(cls))
-            where = "" if source == "file" else f" ({source})"
-            raise ConfigError(f"{path}: unknown key{where}; allowed in [{name}]: {allowed}")
-        if is_options:
-            kwargs[key] = _filter_options(value)
-            continue
-        value = _coerce(path, hints[key], value, from_text=source != "file")
-        _check_range(path, value)
-        kwargs[key] = value
-    return cls(**kwargs)
 
 
 def parse_config(
@@ -407,38 +311,21 @@ def parse_config(
     """The :class:`Config` of TOML ``text``, ``HASKOND_*`` variables of ``env``, and
     ``overrides`` (``{"section.key": value}``, from command-line flags; ``None`` values
     are ignored). Raises ConfigError naming ``name`` (the file) and the key path."""
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{name}: not valid TOML: {err}") from err
-    merged: dict[str, dict[str, tuple[Any, str]]] = {}
-    for sec, table in doc.items():
-        if sec not in _SECTIONS:
-            raise ConfigError(f"{name}: [{sec}]: unknown section; allowed: {', '.join(_SECTIONS)}")
-        if not isinstance(table, dict):
-            raise ConfigError(f"{name}: {sec}: must be a table ([{sec}])")
-        merged[sec] = {k: (v, "file") for k, v in table.items()}
-    for var, value in sorted((env or {}).items()):
-        if not var.startswith(ENV_PREFIX):
-            continue
-        sec, _, key = var[len(ENV_PREFIX) :].lower().partition("_")
-        if sec not in _SECTIONS or not key:
-            raise ConfigError(
-                f"{var}: unknown variable; use HASKOND_<SECTION>_<KEY>, sections: "
-                + ", ".join(_SECTIONS)
-            )
-        merged.setdefault(sec, {})[key] = (value, f"environment {var}")
-    for path, value in (overrides or {}).items():
-        if value is None:
-            continue
-        sec, _, key = path.partition(".")
-        if sec not in _SECTIONS:
-            raise ConfigError(f"{path}: unknown section")
-        merged.setdefault(sec, {})[key] = (value, "command line")
+    merged = merge_sources(
+        load_toml(text, name),
+        _SECTIONS,
+        name=name,
+        env=env,
+        env_prefix=ENV_PREFIX,
+        overrides=overrides,
+    )
+    tables = {"filter": {"options": _filter_options}}
     parts: dict[str, Any] = {}
-    for sec in _SECTIONS:
+    for sec, cls in _SECTIONS.items():
         try:
-            parts[sec] = _section(sec, merged.get(sec, {}))
+            parts[sec] = build_section(
+                cls, sec, merged.get(sec, {}), tables=tables.get(sec), check=_check_range
+            )
         except ConfigError as err:
             raise ConfigError(f"{name}: {err}") from None
     cfg = Config(**parts)

@@ -1,0 +1,199 @@
+"""The one config mechanism of every RFKON program: TOML sections -> frozen dataclasses.
+
+[P] pure: text and mappings in, dataclass instances out; the caller reads the file. Used by
+``haskond.config`` (``haskond run``) and ``sensdug.config`` (``sensdug run``, ``konsens
+serve``); each keeps only its schema (the dataclasses, range checks, sub-tables).
+
+A schema is one dataclass per TOML section; a field's annotation is its type (``bool``,
+``int``, ``float``, ``str``, a ``Literal[...]`` of choices, a tuple of numbers, or ``X |
+None`` for "absent = None"). Precedence, highest first: command-line overrides
+(``{"section.key": value}``; ``None`` = not given), environment variables
+``<PREFIX><SECTION>_<KEY>`` (text, converted), the TOML file, the dataclass defaults. Keys
+whose value is a TOML table (``tables``) come from the file only. Every error is a
+:class:`~haskond.errors.ConfigError` naming the key path and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+import typing
+from collections.abc import Callable, Collection, Mapping
+from dataclasses import fields
+from typing import Any, Literal
+
+from haskond.errors import ConfigError
+
+__all__ = [
+    "FILE",
+    "Values",
+    "allowed",
+    "build_section",
+    "coerce",
+    "load_toml",
+    "merge_sources",
+]
+
+FILE = "file"
+"""The source of values read from the TOML file (others: ``environment VAR``,
+``command line``)."""
+
+Values = dict[str, dict[str, tuple[Any, str]]]
+"""``{section: {key: (value, source)}}``: every given value and where it came from."""
+
+TableParser = Callable[[Any, str], Any]
+"""Parses a sub-table's value; arguments: the value and its key path."""
+
+
+def load_toml(text: str, name: str) -> dict[str, Any]:
+    """The TOML document of ``text``; ConfigError naming ``name`` (the file) when invalid."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{name}: not valid TOML: {err}") from err
+
+
+def merge_sources(
+    doc: Mapping[str, Any],
+    sections: Collection[str],
+    *,
+    name: str = "<config>",
+    env: Mapping[str, str] | None = None,
+    env_prefix: str = "",
+    overrides: Mapping[str, Any] | None = None,
+) -> Values:
+    """Every value of the file ``doc``, then the environment (``env_prefix`` + ``SECTION_KEY``
+    variables; none when ``env_prefix`` is empty), then ``overrides``, each later one
+    replacing an earlier one. Unknown sections raise ConfigError (a file's named with
+    ``name``; keys are checked by :func:`build_section`)."""
+    listed = ", ".join(sections)
+    merged: Values = {}
+    for sec, table in doc.items():
+        if sec not in sections:
+            raise ConfigError(f"{name}: [{sec}]: unknown section; allowed: {listed}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{name}: {sec}: must be a table ([{sec}])")
+        merged[sec] = {k: (v, FILE) for k, v in table.items()}
+    for var, value in sorted((env or {}).items()):
+        if not env_prefix or not var.startswith(env_prefix):
+            continue
+        sec, _, key = var[len(env_prefix) :].lower().partition("_")
+        if sec not in sections or not key:
+            raise ConfigError(
+                f"{var}: unknown variable; use {env_prefix}<SECTION>_<KEY>, sections: {listed}"
+            )
+        merged.setdefault(sec, {})[key] = (value, f"environment {var}")
+    for path, value in (overrides or {}).items():
+        if value is None:
+            continue
+        sec, _, key = path.partition(".")
+        if sec not in sections:
+            raise ConfigError(f"{path}: unknown section; allowed: {listed}")
+        merged.setdefault(sec, {})[key] = (value, "command line")
+    return merged
+
+
+def build_section(
+    cls: type,
+    section: str,
+    values: Mapping[str, tuple[Any, str]],
+    *,
+    tables: Mapping[str, TableParser] | None = None,
+    check: Callable[[str, Any], None] | None = None,
+) -> Any:
+    """``cls(**values)`` with every value checked against its field's annotation.
+
+    ``tables``: keys whose value is a TOML table, parsed by their own function (from the
+    file only). ``check(path, value)``: the schema's range checks, after the type check.
+    Raises ConfigError naming ``section.key``: unknown key (with the allowed keys), wrong
+    type (with the allowed values); ``cls``'s own validation may raise more.
+    """
+    hints = typing.get_type_hints(cls)
+    tables = tables or {}
+    kwargs: dict[str, Any] = {}
+    for key, (value, source) in values.items():
+        path = f"{section}.{key}"
+        if key not in hints or (key in tables and source != FILE):
+            names = ", ".join(f.name for f in fields(cls))
+            where = "" if source == FILE else f" ({source})"
+            raise ConfigError(f"{path}: unknown key{where}; allowed in [{section}]: {names}")
+        if key in tables:
+            kwargs[key] = tables[key](value, path)
+            continue
+        value = coerce(path, hints[key], value, from_text=source != FILE)
+        if check is not None:
+            check(path, value)
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def allowed(tp: Any) -> str:
+    """What a value of type ``tp`` may be, for an error message."""
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    if args:
+        tp = args[0]
+    if origin is tuple:
+        return "an array of numbers"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
+        tp, str(tp)
+    )
+
+
+def coerce(path: str, tp: Any, value: Any, *, from_text: bool) -> Any:
+    """``value`` checked against the annotation ``tp`` (ints become floats for ``float``);
+    ``from_text``: a string from the environment or a flag, converted first. Raises
+    ConfigError naming ``path`` and the allowed values."""
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise ConfigError(f"{path}: {value!r} is not {allowed(tp)}")
+        return value
+    args = typing.get_args(tp)
+    if origin is not None and type(None) in args:  # X | None: TOML has no null; absent = None
+        inner = next(a for a in args if a is not type(None))
+        return coerce(path, inner, value, from_text=from_text)
+    if origin is tuple:
+        if not isinstance(value, list | tuple) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value
+        ):
+            raise ConfigError(f"{path}: {value!r} is not {allowed(tp)}")
+        if len(args) >= 2 and args[1] is not Ellipsis and len(value) != len(args):
+            raise ConfigError(f"{path}: needs {len(args)} numbers, got {len(value)}")
+        return tuple(float(v) for v in value)
+    if from_text and isinstance(value, str) and tp is not str:
+        value = _from_text(path, tp, value)
+    if tp is bool:
+        ok = isinstance(value, bool)
+    elif tp is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif tp is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        if ok:
+            value = float(value)
+            ok = math.isfinite(value)
+    elif tp is str:
+        ok = isinstance(value, str)
+    else:  # pragma: no cover - only the types above are declared
+        ok = isinstance(value, tp)
+    if not ok:
+        raise ConfigError(f"{path}: {value!r} is not {allowed(tp)}")
+    return value
+
+
+def _from_text(path: str, tp: Any, text: str) -> Any:
+    t = text.strip()
+    if tp is bool:
+        low = t.lower()
+        if low in ("true", "1", "yes", "on"):
+            return True
+        if low in ("false", "0", "no", "off"):
+            return False
+        raise ConfigError(f"{path}: {text!r} is not true or false")
+    try:
+        return int(t) if tp is int else float(t)
+    except ValueError:
+        raise ConfigError(f"{path}: {text!r} is not {allowed(tp)}") from None
