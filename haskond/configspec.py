@@ -26,6 +26,7 @@ from haskond.errors import ConfigError
 
 __all__ = [
     "FILE",
+    "TableParser",
     "Values",
     "allowed",
     "build_section",

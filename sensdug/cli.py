@@ -60,7 +60,7 @@ def _konsens_serve(args: argparse.Namespace) -> int:
     cfg = parse_konsens_config(
         _read_config(args.config),
         {"listen": args.listen, "mongo": args.mongo, "db": args.db},
-        source=args.config or "defaults",
+        source=args.config or "<flags>",
     )
 
     async def serve() -> None:
@@ -133,7 +133,7 @@ def _sensdug_config(args: argparse.Namespace, **extra: Any) -> Any:
             "state_dir": args.state_dir,
             **extra,
         },
-        source=args.config or "defaults",
+        source=args.config or "<flags>",
     )
     if cfg.node is None:
         from dataclasses import replace

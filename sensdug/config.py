@@ -1,21 +1,22 @@
 """Configuration of ``konsens serve`` and ``sensdug run`` from TOML text.
 
-[P] pure: text in, frozen dataclasses out (``tomllib`` parses; no file I/O here, cli.py
-reads the file). Precedence: command-line flags > the file > the defaults below. Unknown
-keys and bad values raise :class:`~haskond.errors.ConfigError` naming the key path (e.g.
+[P] pure: text in, frozen dataclasses out (no file I/O here, cli.py reads the file). Only
+the schemas live here; parsing, type checks, precedence and error messages are haskond's
+one config mechanism, :mod:`haskond.configspec`. Precedence: command-line flags > the file
+> the defaults below (no environment variables). Unknown keys and bad values raise
+:class:`~haskond.errors.ConfigError` naming the key path and what is allowed (e.g.
 ``konsens.max_connections``). The commented examples are systemd/konsens.toml and
-systemd/sensdug.toml. (haskond will get its own parser, haskond/config.py, with the same
-rules; when it lands, the shared parts can move there.)
+systemd/sensdug.toml.
 """
 
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from typing import Any
 
+from haskond.configspec import TableParser, build_section, load_toml, merge_sources
 from haskond.errors import ConfigError
 from sensdug.protocol import MAX_LINE_BYTES, Position
 
@@ -124,61 +125,35 @@ class SensdugConfig:
             raise ConfigError("sensdug.iface / sensdug.state_dir: must not be empty")
 
 
-_TYPES: dict[str, tuple[type, ...]] = {
-    "str": (str,),
-    "int": (int,),
-    "float": (int, float),
-    "bool": (bool,),
-}
-
-
-def _kind(annotation: str) -> str:
-    base = annotation.replace(" | None", "")
-    return {"str": "str", "int": "int", "float": "float", "bool": "bool"}.get(base, base)
-
-
-def _coerce(value: Any, annotation: str, key: str) -> Any:
-    optional = "| None" in annotation
-    kind = _kind(annotation)
-    if kind in _TYPES:
-        ok = isinstance(value, _TYPES[kind]) and not (kind != "bool" and isinstance(value, bool))
-        if not ok:
-            raise ConfigError(
-                f"{key}: expected {kind}{' (or absent)' if optional else ''}, "
-                f"got {type(value).__name__} {value!r}"
-            )
-        return float(value) if kind == "float" else value
-    raise ConfigError(f"{key}: unsupported key")  # pragma: no cover (tables handled apart)
-
-
-def _scalars(cls: type, table: Mapping[str, Any], section: str, tables: set[str]) -> dict[str, Any]:
-    known = {f.name: f.type for f in fields(cls)}
-    out: dict[str, Any] = {}
-    for k, v in table.items():
-        key = f"{section}.{k}"
-        if k in tables:
-            continue
-        if k not in known:
-            raise ConfigError(f"{key}: unknown key")
-        out[k] = _coerce(v, str(known[k]), key)
-    return out
-
-
-def _parse(text: str, source: str) -> dict[str, Any]:
+def _parse(
+    cls: type,
+    section: str,
+    text: str,
+    overrides: Mapping[str, Any] | None,
+    source: str,
+    tables: Mapping[str, TableParser],
+) -> Any:
+    """One section ``[section]`` of TOML ``text`` with flag ``overrides`` (bare keys; None =
+    not given), through haskond's config mechanism (:mod:`haskond.configspec`)."""
+    merged = merge_sources(
+        load_toml(text, source),
+        (section,),
+        name=source,
+        overrides={f"{section}.{k}": v for k, v in (overrides or {}).items()},
+    )
     try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{source}: not valid TOML: {err}") from err
+        return build_section(cls, section, merged.get(section, {}), tables=tables)
+    except ConfigError as err:
+        raise ConfigError(f"{source}: {err}") from None
 
 
-def _only(doc: Mapping[str, Any], section: str) -> Mapping[str, Any]:
-    extra = set(doc) - {section}
-    if extra:
-        raise ConfigError(f"{sorted(extra)[0]}: unknown section (expected [{section}])")
-    table = doc.get(section, {})
-    if not isinstance(table, dict):
-        raise ConfigError(f"{section}: must be a table")
-    return table
+def _tokens(tokens: Any, key: str) -> dict[str, str]:
+    if not isinstance(tokens, dict):
+        raise ConfigError(f'{key}: must be a table of node = "token"')
+    for node, tok in tokens.items():
+        if not isinstance(tok, str) or not tok:
+            raise ConfigError(f"{key}.{node}: must be a non-empty string")
+    return dict(tokens)
 
 
 def parse_konsens_config(
@@ -186,18 +161,10 @@ def parse_konsens_config(
 ) -> KonsensConfig:
     """A :class:`KonsensConfig` from TOML text (section ``[konsens]``, sub-table
     ``[konsens.tokens]`` node = token), then ``overrides`` (flag values; None = not given)."""
-    table = _only(_parse(text, source), "konsens")
-    values = _scalars(KonsensConfig, table, "konsens", {"tokens"})
-    if "tokens" in table:
-        tokens = table["tokens"]
-        if not isinstance(tokens, dict):
-            raise ConfigError('konsens.tokens: must be a table of node = "token"')
-        for node, tok in tokens.items():
-            if not isinstance(tok, str) or not tok:
-                raise ConfigError(f"konsens.tokens.{node}: must be a non-empty string")
-        values["tokens"] = dict(tokens)
-    cfg = KonsensConfig(**values)
-    return _override(cfg, overrides, "konsens")
+    cfg: KonsensConfig = _parse(
+        KonsensConfig, "konsens", text, overrides, source, {"tokens": _tokens}
+    )
+    return cfg
 
 
 def parse_sensdug_config(
@@ -205,12 +172,10 @@ def parse_sensdug_config(
 ) -> SensdugConfig:
     """A :class:`SensdugConfig` from TOML text (section ``[sensdug]``, optional sub-table
     ``[sensdug.pos]`` with x, y, floor, map), then ``overrides``."""
-    table = _only(_parse(text, source), "sensdug")
-    values = _scalars(SensdugConfig, table, "sensdug", {"pos"})
-    if "pos" in table:
-        values["pos"] = _position(table["pos"], "sensdug.pos")
-    cfg = SensdugConfig(**values)
-    return _override(cfg, overrides, "sensdug")
+    cfg: SensdugConfig = _parse(
+        SensdugConfig, "sensdug", text, overrides, source, {"pos": _position}
+    )
+    return cfg
 
 
 def _position(p: Any, key: str) -> Position:
@@ -231,14 +196,3 @@ def _position(p: Any, key: str) -> Position:
     if not isinstance(map_id, str) or not map_id:
         raise ConfigError(f"{key}.map: must be a non-empty string")
     return Position(float(x), float(y), floor, map_id)
-
-
-def _override(cfg: Any, overrides: Mapping[str, Any] | None, section: str) -> Any:
-    if not overrides:
-        return cfg
-    known = {f.name for f in fields(cfg)}
-    given = {k: v for k, v in overrides.items() if v is not None}
-    for k in given:
-        if k not in known:
-            raise ConfigError(f"{section}.{k}: unknown key")
-    return replace(cfg, **given)

@@ -463,13 +463,13 @@ def test_konsens_cli_config_errors_name_the_key(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("text", "words"),
     [
-        ("[konsens]\nlisten = 7447\n", "konsens.listen: expected str"),
+        ("[konsens]\nlisten = 7447\n", "konsens.listen: 7447 is not a string"),
         ('[konsens]\nlisten = "nohost"\n', "konsens.listen: expected HOST:PORT"),
         ("[konsens]\nmax_connections = 0\n", "konsens.max_connections: must be >= 1"),
         ("[konsens]\nline_timeout_s = -1\n", "konsens.line_timeout_s: must be > 0"),
         ('[konsens]\ntls_cert = "c.pem"\n', "give both or neither"),
         ("[konsens.tokens]\nn1 = 5\n", "konsens.tokens.n1: must be a non-empty string"),
-        ("[other]\n", "other: unknown section"),
+        ("[other]\n", "[other]: unknown section; allowed: konsens"),
         ("[konsens\n", "not valid TOML"),
     ],
 )

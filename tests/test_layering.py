@@ -94,13 +94,15 @@ ALLOWED: dict[tuple[str, str, str], str] = {
 }
 # Modules that are pure today; dropping the [P] marker must not silently exempt one.
 KNOWN_PURE = _words(
-    "haskond/config.py haskond/core.py haskond/dsk.py haskond/dsksim.py haskond/errors.py "
+    "haskond/config.py haskond/configspec.py haskond/core.py haskond/dsk.py "
+    "haskond/dsksim.py haskond/errors.py "
     "haskond/events.py haskond/filter.py haskond/measurement.py haskond/odometry.py "
     "haskond/pose.py haskond/radiomap.py haskond/resample.py haskond/sessionlog.py "
     "haskond/wifi.py sensdug/protocol.py"
 )
 SENSDUG_MAY_IMPORT = _words(
-    "haskond haskond.wifi haskond.config haskond.scanner haskond.service haskond.errors"
+    "haskond haskond.wifi haskond.config haskond.configspec haskond.scanner haskond.service "
+    "haskond.errors"
 )
 
 

@@ -171,8 +171,11 @@ def test_outbox_is_durable_bounded_and_drops_the_oldest(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("text", "words"),
     [
-        ("[sensdug]\nintervall_s = 3\n", "sensdug.intervall_s: unknown key"),
-        ('[sensdug]\ninterval_s = "3"\n', "sensdug.interval_s: expected float"),
+        (
+            "[sensdug]\nintervall_s = 3\n",
+            "sensdug.intervall_s: unknown key; allowed in [sensdug]: konsens, node",
+        ),
+        ('[sensdug]\ninterval_s = "3"\n', "sensdug.interval_s: '3' is not a number"),
         ("[sensdug]\ninterval_s = 0\n", "sensdug.interval_s: must be > 0"),
         ('[sensdug]\nkonsens = "host"\n', "sensdug.konsens: expected HOST:PORT"),
         ('[sensdug]\nscan_mode = "active"\n', "sensdug.scan_mode"),
