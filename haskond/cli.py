@@ -278,24 +278,12 @@ def _replay_summary(
 
 def _unix_time(text: str) -> float:
     """Unix seconds, or an ISO 8601 date/time (UTC when it names no zone)."""
-    import datetime as dt
-    import math
+    from haskond.configspec import unix_time
 
     try:
-        value = float(text)
-    except ValueError:
-        try:
-            when = dt.datetime.fromisoformat(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"not Unix seconds or an ISO 8601 time: {text!r}"
-            ) from None
-        if when.tzinfo is None:
-            when = when.replace(tzinfo=dt.UTC)
-        return when.timestamp()
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"not a finite time: {text!r}")
-    return value
+        return unix_time(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def _add_map_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -15,7 +15,9 @@ whose value is a TOML table (``tables``) come from the file only. Every error is
 
 from __future__ import annotations
 
+import datetime
 import math
+import re
 import tomllib
 import typing
 from collections.abc import Callable, Collection, Mapping
@@ -33,6 +35,9 @@ __all__ = [
     "coerce",
     "load_toml",
     "merge_sources",
+    "mongo_timeout_options",
+    "redact_uri",
+    "unix_time",
 ]
 
 FILE = "file"
@@ -198,3 +203,41 @@ def _from_text(path: str, tp: Any, text: str) -> Any:
         return int(t) if tp is int else float(t)
     except ValueError:
         raise ConfigError(f"{path}: {text!r} is not {allowed(tp)}") from None
+
+
+# --------------------------------------------------------------------------- value helpers
+# Values that both haskond and sensdug take from flags and config files.
+
+
+def unix_time(text: str) -> float:
+    """A ``--since`` value: Unix seconds, or an ISO 8601 date/time (UTC when it names no
+    zone). Raises ValueError saying what is wrong (argparse shows it)."""
+    try:
+        value = float(text)
+    except ValueError:
+        try:
+            when = datetime.datetime.fromisoformat(text)
+        except ValueError:
+            raise ValueError(f"not Unix seconds or an ISO 8601 time: {text!r}") from None
+        if when.tzinfo is None:
+            when = when.replace(tzinfo=datetime.UTC)
+        return when.timestamp()
+    if not math.isfinite(value):
+        raise ValueError(f"not a finite time: {text!r}")
+    return value
+
+
+def redact_uri(uri: str) -> str:
+    """``uri`` (e.g. ``mongodb://user:pw@host``) with any password replaced by ``***``, for
+    messages and logs."""
+    return re.sub(r"(//[^/:@]*):[^/@]*@", r"\1:***@", uri)
+
+
+def mongo_timeout_options(uri: str, timeout_s: float) -> dict[str, int]:
+    """``pymongo.MongoClient`` keyword options bounding server selection and connecting by
+    ``timeout_s``, except where ``uri`` sets that timeout itself (the URI wins)."""
+    return {
+        name: int(timeout_s * 1000)
+        for name in ("serverSelectionTimeoutMS", "connectTimeoutMS")
+        if name.lower() not in uri.lower()
+    }

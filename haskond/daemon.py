@@ -37,6 +37,7 @@ from typing import IO, Any
 
 from haskond import __version__
 from haskond.config import Config, changed_keys, parse_config
+from haskond.configspec import redact_uri
 from haskond.core import Localizer, PoseRecord
 from haskond.errors import ConfigError, HaskondError, RadioMapError, ScanError
 from haskond.events import DskBytes, Event
@@ -96,8 +97,6 @@ def map_source(cfg: Config) -> str:
     """The configured map source for logs: the file, or the MongoDB URI without password."""
     if cfg.map.file:
         return cfg.map.file
-    from haskond.mapstore import redact_uri  # type: ignore[import-not-found]
-
     return f"{redact_uri(cfg.map.mongo_uri)} {cfg.map.mongo_db}"
 
 

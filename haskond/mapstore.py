@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import re
 from typing import Any
 
 import pymongo
 import pymongo.errors
 
+from haskond.configspec import mongo_timeout_options, redact_uri
 from haskond.errors import MapStoreError
 from haskond.mapbuild import (
     DEFAULT_COLLECTION,
@@ -30,11 +30,6 @@ from haskond.radiomap import RadioMap
 log = logging.getLogger(__name__)
 
 DEFAULT_TIMEOUT_S = 5.0  # server selection: long enough for a slow start, short for a typo
-
-
-def redact_uri(uri: str) -> str:
-    """``uri`` with any password replaced by ``***`` (for messages and logs)."""
-    return re.sub(r"(//[^/:@]*):[^/@]*@", r"\1:***@", uri)
 
 
 def build_radio_map(
@@ -63,11 +58,7 @@ def build_radio_map(
     """
     query = MapQuery(floor=floor, map_id=map_id, since=since, min_samples=min_samples)
     where = f"{redact_uri(uri)} {db}.{collection}"
-    options = {
-        name: int(timeout_s * 1000)
-        for name in ("serverSelectionTimeoutMS", "connectTimeoutMS")
-        if name.lower() not in uri.lower()  # a timeout in the URI wins
-    }
+    options = mongo_timeout_options(uri, timeout_s)
     try:
         client: pymongo.MongoClient[dict[str, Any]] = pymongo.MongoClient(uri, **options)
     except (pymongo.errors.ConfigurationError, pymongo.errors.InvalidURI, ValueError) as err:

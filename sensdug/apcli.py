@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from haskond.configspec import unix_time
 from sensdug.apfit import ApFit, FitOptions, fit_ap
 from sensdug.apstore import (
     DEFAULT_COLLECTION,
@@ -30,13 +31,11 @@ VERSION = 1
 
 
 def _unix_s(text: str) -> float:
+    """``--since``: haskond's one parser of times (Unix seconds or ISO 8601)."""
     try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not Unix seconds: {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"not a finite time: {text!r}")
-    return value
+        return unix_time(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def _height(text: str) -> float:

@@ -10,7 +10,6 @@ Like haskond's map pipeline, every ``$group`` key is a string built with ``$conc
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,6 +17,8 @@ import numpy as np
 import pymongo
 import pymongo.errors
 from numpy.typing import NDArray
+
+from haskond.configspec import mongo_timeout_options, redact_uri
 
 DEFAULT_URI = "mongodb://127.0.0.1:27017"
 DEFAULT_DB = "rfkon"
@@ -41,11 +42,6 @@ class ApObservations:
     xy: NDArray[np.float64]
     rss_dbm: NDArray[np.float64]
     readings: NDArray[np.int64]
-
-
-def redact_uri(uri: str) -> str:
-    """``uri`` with any password replaced by ``***``."""
-    return re.sub(r"(//[^/:@]*):[^/@]*@", r"\1:***@", uri)
 
 
 def _num_key(path: str) -> dict[str, Any]:
@@ -131,11 +127,7 @@ def load_observations(
     Raises:
         ApStoreError: MongoDB unreachable, a bad URI, or the query failed.
     """
-    options = {
-        name: int(timeout_s * 1000)
-        for name in ("serverSelectionTimeoutMS", "connectTimeoutMS")
-        if name.lower() not in uri.lower()  # a timeout in the URI wins
-    }
+    options = mongo_timeout_options(uri, timeout_s)
     where = f"{redact_uri(uri)} {db}.{collection}"
     try:
         client: pymongo.MongoClient[dict[str, Any]] = pymongo.MongoClient(uri, **options)

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -35,19 +34,14 @@ from types import TracebackType
 import pymongo
 import pytest
 
+from bench.livesim import free_port  # one free-port helper for every real part
+
 START_TIMEOUT_S = 30.0  # a safety net: nx-27017 is up in well under a second here
 STOP_TIMEOUT_S = 10.0
 
 
 class MongoServerError(RuntimeError):
     """The test server could not be started, or cannot be stopped (external server)."""
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _nx_executable() -> str:

@@ -162,3 +162,24 @@ def test_scan_handling_keys() -> None:
     assert (cfg.filter.lag_compensation, cfg.filter.skip_stale) == (True, False)
     with pytest.raises(ConfigError, match=r"filter\.skip_stale: 1 is not true or false"):
         parse_config(MINIMAL + "[filter]\nskip_stale = 1\n")
+
+
+def test_shared_value_helpers() -> None:
+    """The one ``--since`` parser (haskond map build, konsens aps estimate) and the MongoDB
+    URI helpers (haskond.mapstore, sensdug.apstore)."""
+    from haskond.configspec import mongo_timeout_options, redact_uri, unix_time
+
+    assert unix_time("1700000000.5") == 1700000000.5
+    assert unix_time("2026-12-15T00:00:00") == unix_time("2026-12-15T01:00:00+01:00")
+    for bad in ("yesterday", "nan", "inf"):
+        with pytest.raises(ValueError, match="not "):
+            unix_time(bad)
+    assert redact_uri("mongodb://u:secret@h:27017/db") == "mongodb://u:***@h:27017/db"
+    assert redact_uri("mongodb://h:27017") == "mongodb://h:27017"
+    assert mongo_timeout_options("mongodb://h", 2.5) == {
+        "serverSelectionTimeoutMS": 2500,
+        "connectTimeoutMS": 2500,
+    }
+    assert mongo_timeout_options("mongodb://h/?serverSelectionTimeoutMS=9", 2.5) == {
+        "connectTimeoutMS": 2500
+    }
