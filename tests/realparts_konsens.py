@@ -1,5 +1,6 @@
 """Test helpers for KONSENS and SensDug: a line client, a self-signed TLS certificate
-(made at test time with the ``openssl`` program), and a KONSENS fixture on a free port."""
+(made at test time with the ``openssl`` program), and a KONSENS fixture on a free port.
+``wait_for`` is realparts_mqtt's, re-exported for the KONSENS and SensDug tests."""
 
 from __future__ import annotations
 
@@ -131,12 +132,3 @@ def konsens(mongo_server: MongoServer, mongo_db: str) -> Iterator[KonsensInThrea
     """A KONSENS (defaults, free port) on the session MongoDB, a fresh database."""
     with KonsensInThread(konsens_config(mongo_server, mongo_db)) as k:
         yield k
-
-
-def wait_for(pred: Any, timeout_s: float = WAIT_S, what: str = "condition") -> None:
-    """Poll ``pred()`` until true; fail after ``timeout_s`` (a safety net)."""
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
