@@ -17,6 +17,7 @@ from typing import Any
 
 import pytest
 from realparts_mongo import MongoServer
+from realparts_mqtt import wait_for  # noqa: F401 - re-exported: one polling helper
 
 from sensdug.config import KonsensConfig
 from sensdug.konsens import KonsensInThread
