@@ -490,6 +490,7 @@ class Daemon:
         self._map_retry_at: float | None = None
         self._map_loader = _MapLoader()
         self._reload_pending = False  # a SIGHUP's load runs: READY=1 follows its result
+        self._load_wanted = False  # a (re)load to start as soon as none is under way
         self.reader: SerialReader | None = None
         self.scan_thread: _ScanThread | None = None
         self.link: MqttLink | None = None
@@ -852,10 +853,12 @@ class Daemon:
             self._do_reload()
         elif self._map_retry_at is not None and now >= self._map_retry_at:
             self._map_retry_at = None
-            self._map_loader.request(self.cfg)
+            self._load_wanted = True
         result = self._map_loader.take()
         if result is not None:
             self._apply_map(result)
+        if self._load_wanted and self._map_loader.request(self.cfg):
+            self._load_wanted = False  # else one is under way: asked again at the next tick
         link = self.link
         assert link is not None
         if link.service() or (link.connected and now >= self._next_status):
@@ -1012,8 +1015,7 @@ class Daemon:
             logging.getLogger("haskond").setLevel(new.log.level.upper())
         self._reload_pending = True
         self._map_retry_at = None
-        if not self._map_loader.request(self.cfg):
-            log.info("reload: a map load is under way; its result answers this SIGHUP")
+        self._load_wanted = True  # with the config just read, after any load under way
 
     def _apply_map(self, result: _MapResult) -> None:
         """Swap in a loaded map (the pose kept), or keep the old one and retry later."""
@@ -1025,7 +1027,7 @@ class Daemon:
             else:
                 self._map_loaded(loc, result.radio_map)
         finally:
-            if self._reload_pending:
+            if self._reload_pending and not self._load_wanted:
                 self._reload_pending = False
                 self.notifier.ready(self._status_line())  # ends the RELOADING=1
 

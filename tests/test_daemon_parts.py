@@ -17,7 +17,15 @@ from realparts_mqtt import Subscriber, wait_for
 
 from bench.livesim import Mosquitto, PtyDsk, free_port, mosquitto_path, simulate_laps, world_map
 from haskond.config import parse_config
-from haskond.daemon import Daemon, RotatingRecorder, map_hash, read_saved, write_atomic
+from haskond.daemon import (
+    Daemon,
+    RotatingRecorder,
+    _MapLoader,
+    map_hash,
+    read_saved,
+    write_atomic,
+)
+from haskond.errors import MapStoreError
 from haskond.events import DskBytes, IwText, Truth
 from haskond.messages import (
     MessageError,
@@ -124,6 +132,33 @@ def test_map_hash_follows_content() -> None:
     a, b = world_map(), world_map()
     assert map_hash(a) == map_hash(b)
     assert map_hash(a) != map_hash(world_map(seed=1))
+
+
+def test_map_loader_runs_one_load_at_a_time_off_the_caller() -> None:
+    """The daemon's reloads (a MongoDB down takes its timeout to fail) run in a thread: one
+    at a time, the result taken once; an error is a result, not a crash."""
+    release = threading.Event()
+    calls: list[str] = []
+    world = world_map()
+
+    def load(cfg: object) -> object:
+        calls.append(str(cfg))
+        release.wait(10.0)
+        if cfg == "down":
+            raise MapStoreError("cannot reach MongoDB")
+        return world
+
+    loader = _MapLoader(load)  # type: ignore[arg-type]
+    assert loader.request("up")  # type: ignore[arg-type]
+    assert not loader.request("again") and loader.busy  # type: ignore[arg-type]
+    assert loader.take() is None  # still loading: the caller goes on
+    release.set()
+    got = wait_for(loader.take, "the loaded map")
+    assert got.radio_map is world and got.error is None
+    assert not loader.busy and loader.take() is None and calls == ["up"]
+    assert loader.request("down")  # type: ignore[arg-type]
+    failed = wait_for(loader.take, "the failed load")
+    assert failed.radio_map is None and isinstance(failed.error, MapStoreError)
 
 
 def test_particles_message_downsamples_deterministically() -> None:
