@@ -212,7 +212,8 @@ class Agent:
 
     def run(self) -> None:
         """Scan every ``interval_s`` until :meth:`stop`; READY=1 once the outbox is open
-        and the sender runs; WATCHDOG=1 after each loop that made progress."""
+        and the sender runs; WATCHDOG=1 (``haskond.service.Notifier``) after each scan and
+        every half watchdog period while waiting, only while the sender thread is alive."""
         self.start_sender()
         self._notifier.ready(f"node {self.node}, {len(self.outbox)} queued")
         ping_s = self._notifier.watchdog_period_s()
