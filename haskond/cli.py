@@ -157,6 +157,19 @@ def _add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         action="store_true",
         help="print the summary on stdout (when --out is a file) instead of stderr",
     )
+    r.add_argument(
+        "--lag-compensation",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="apply a scan at the time its readings were taken (filter.lag_compensation; "
+        "default on)",
+    )
+    r.add_argument(
+        "--skip-stale",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="skip readings and scans already used (filter.skip_stale; default on)",
+    )
     r.set_defaults(func=_cmd_replay)
 
 
@@ -181,7 +194,12 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             else:
                 out = stack.enter_context(open(args.out, "w", encoding="utf-8"))
             localizer = Localizer(
-                radio_map, session.header.robot, n_particles=args.particles, seed=args.seed
+                radio_map,
+                session.header.robot,
+                n_particles=args.particles,
+                seed=args.seed,
+                lag_compensation=args.lag_compensation,
+                skip_stale=args.skip_stale,
             )
             events = pace(session, args.speed, sleep=time.sleep, clock=time.monotonic)
             for rec in localizer.run(events):
@@ -260,24 +278,12 @@ def _replay_summary(
 
 def _unix_time(text: str) -> float:
     """Unix seconds, or an ISO 8601 date/time (UTC when it names no zone)."""
-    import datetime as dt
-    import math
+    from haskond.configspec import unix_time
 
     try:
-        value = float(text)
-    except ValueError:
-        try:
-            when = dt.datetime.fromisoformat(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"not Unix seconds or an ISO 8601 time: {text!r}"
-            ) from None
-        if when.tzinfo is None:
-            when = when.replace(tzinfo=dt.UTC)
-        return when.timestamp()
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"not a finite time: {text!r}")
-    return value
+        return unix_time(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def _add_map_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -147,3 +147,39 @@ def test_config_check_command(tmp_path: Path) -> None:
     no = subprocess.run([*run, str(bad)], capture_output=True, text=True, check=False)
     assert no.returncode == 2
     assert "mqtt.qos: 5 is not one of 0, 1, 2" in no.stderr
+
+
+def test_scan_handling_keys() -> None:
+    """``filter.lag_compensation`` / ``filter.skip_stale``: on by default, off from the file
+    or the environment, anything but a boolean refused naming the key."""
+    assert (
+        parse_config(MINIMAL).filter.lag_compensation,
+        parse_config(MINIMAL).filter.skip_stale,
+    ) == (True, True)
+    cfg = parse_config(MINIMAL + "[filter]\nlag_compensation = false\n")
+    assert (cfg.filter.lag_compensation, cfg.filter.skip_stale) == (False, True)
+    cfg = parse_config(MINIMAL, {"HASKOND_FILTER_SKIP_STALE": "off"})
+    assert (cfg.filter.lag_compensation, cfg.filter.skip_stale) == (True, False)
+    with pytest.raises(ConfigError, match=r"filter\.skip_stale: 1 is not true or false"):
+        parse_config(MINIMAL + "[filter]\nskip_stale = 1\n")
+
+
+def test_shared_value_helpers() -> None:
+    """The one ``--since`` parser (haskond map build, konsens aps estimate) and the MongoDB
+    URI helpers (haskond.mapstore, sensdug.apstore)."""
+    from haskond.configspec import mongo_timeout_options, redact_uri, unix_time
+
+    assert unix_time("1700000000.5") == 1700000000.5
+    assert unix_time("2026-12-15T00:00:00") == unix_time("2026-12-15T01:00:00+01:00")
+    for bad in ("yesterday", "nan", "inf"):
+        with pytest.raises(ValueError, match="not "):
+            unix_time(bad)
+    assert redact_uri("mongodb://u:secret@h:27017/db") == "mongodb://u:***@h:27017/db"
+    assert redact_uri("mongodb://h:27017") == "mongodb://h:27017"
+    assert mongo_timeout_options("mongodb://h", 2.5) == {
+        "serverSelectionTimeoutMS": 2500,
+        "connectTimeoutMS": 2500,
+    }
+    assert mongo_timeout_options("mongodb://h/?serverSelectionTimeoutMS=9", 2.5) == {
+        "connectTimeoutMS": 2500
+    }
