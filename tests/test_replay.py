@@ -60,15 +60,15 @@ TOLERANCE = {
 # (the mean distance of a point to its grid cell's centre); odometry brings it below that.
 # The robot starts with an unknown pose and heading (global localisation while driving):
 # in the first ~20 scans the posterior is multimodal and the estimate can jump between
-# modes (seen up to 6.3 m off for one scan on 4 of 16 seeds), so the tracking bounds apply
-# from scan DEMO_SETTLED_AFTER on. Measured there (core with scan timing, 2026-12-15): max
-# 0.59 m, mean <= 0.24 m (seed 0: see the golden); over all poses the mean is 0.27 ... 0.60
-# m, set by the transient (seed 0: 0.43 m; the bound applies to seed 0). Bounds = x ~1.5:
-# they catch a regression (a lost robot, a biased filter) and leave room for retuning.
+# modes (over 6 m off for a few scans on 4 of 16 seeds), so the tracking bounds apply from
+# scan DEMO_SETTLED_AFTER on. Measured there (scan timing + the issue-9 filter, 2026-12-15):
+# max 0.66 m, mean <= 0.27 m (seed 0: see the golden); over all poses the mean is 0.25 ...
+# 0.58 m, set by the transient (seed 0: 0.47 m; tests/test_demo_seeds.py checks all 16).
+# Bounds = x ~1.3-1.5: they catch a regression (a lost robot, a biased filter) and leave room for retuning.
 DEMO_SETTLED_AFTER = 30  # poses (about 30 s of driving)
 DEMO_SETTLED_MAX_ERROR_M = 1.0
 DEMO_SETTLED_MEAN_ERROR_M = 0.40
-DEMO_MEAN_ERROR_BOUND_M = 0.60  # all poses, global localisation included
+DEMO_MEAN_ERROR_BOUND_M = 0.75  # all poses, global localisation included
 DEMO_CONVERGED_BY_S = 20.0  # first converged record within 20 s of the start
 
 BUSY_STDERR = "command failed: Device or resource busy (-16)\n"
