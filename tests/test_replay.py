@@ -64,7 +64,8 @@ TOLERANCE = {
 # scan DEMO_SETTLED_AFTER on. Measured there (scan timing + the issue-9 filter, 2026-12-15):
 # max 0.66 m, mean <= 0.27 m (seed 0: see the golden); over all poses the mean is 0.25 ...
 # 0.58 m, set by the transient (seed 0: 0.47 m; tests/test_demo_seeds.py checks all 16).
-# Bounds = x ~1.3-1.5: they catch a regression (a lost robot, a biased filter) and leave room for retuning.
+# Bounds = x ~1.3-1.5: they catch a regression (a lost robot, a biased filter) and leave
+# room for retuning.
 DEMO_SETTLED_AFTER = 30  # poses (about 30 s of driving)
 DEMO_SETTLED_MAX_ERROR_M = 1.0
 DEMO_SETTLED_MEAN_ERROR_M = 0.40
