@@ -36,6 +36,8 @@ BEHAVIOUR = "tests/test_filter_behaviour.py"
 FILTER_TESTS = ("tests/test_filter.py",)
 MEAS_TESTS = ("tests/test_measurement.py",)
 DEMO_TESTS = ("tests/test_demo_seeds.py", "tests/test_replay.py")
+ESTIMATE_TESTS = ("tests/test_estimate.py",)
+RECOVERY_TESTS = ("tests/test_recovery.py",)
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,11 +56,11 @@ MUTATIONS = (
     Mutation(
         "converged-heading-off",
         "haskond/**/*.py",
-        r"return self\._travel_m < fo\.converged_heading_after_m or resultant >= "
-        r"fo\.converged_heading_r",
+        r"return travel_m < self\.converged_heading_after_m or resultant >= "
+        r"self\.converged_heading_r",
         "return True",
         "the heading rule of `converged` switched off",
-        (BEHAVIOUR, *FILTER_TESTS),
+        (BEHAVIOUR, *ESTIMATE_TESTS, *FILTER_TESTS),
     ),
     Mutation(
         "sigma-max-clip-removed",
@@ -112,26 +114,66 @@ MUTATIONS = (
     Mutation(
         "motion-noise-x10",
         "haskond/**/*.py",
-        r"a1, a2, a3, a4 = fo\.alpha\n",
-        "a1, a2, a3, a4 = (100.0 * a for a in fo.alpha)  # sd x 10\n",
+        r"a1, a2, a3, a4 = self\.alpha\n",
+        "a1, a2, a3, a4 = (100.0 * a for a in self.alpha)  # sd x 10\n",
         "the AMCL motion noise x 10 (variances x 100)",
         (BEHAVIOUR, *FILTER_TESTS),
     ),
     Mutation(
         "recovery-gap-x3",
         "haskond/**/*.py",
-        r"frac = \(gap - fo\.recovery_gap_lo\) / \(fo\.recovery_gap_hi - fo\.recovery_gap_lo\)",
-        "frac = (gap - 3 * fo.recovery_gap_lo) / (3 * fo.recovery_gap_hi - 3 * fo.recovery_gap_lo)",
+        r"frac = \(z - self\.gap_lo\) / \(self\.gap_hi - self\.gap_lo\)",
+        "frac = (z - 3 * self.gap_lo) / (3 * self.gap_hi - 3 * self.gap_lo)",
         "the sensor-resetting gap thresholds x 3 (a slow recovery)",
-        FILTER_TESTS,
+        (*RECOVERY_TESTS, *FILTER_TESTS),
     ),
     Mutation(
         "converged-weight-ignored",
         "haskond/**/*.py",
-        r"weight >= fo\.converged_weight\n",
+        r"weight >= self\.converged_weight\n",
         "True\n",
         "`converged` no longer asks for the cluster's share of the weight",
-        (BEHAVIOUR, *FILTER_TESTS, *DEMO_TESTS),
+        (BEHAVIOUR, *ESTIMATE_TESTS, *FILTER_TESTS, *DEMO_TESTS),
+    ),
+    Mutation(
+        "converged-support-ignored",
+        "haskond/**/*.py",
+        r"return int\(np\.count_nonzero\(self\._mask\)\) >= self\.converged_support \* self\.n",
+        "return True",
+        "`converged` no longer asks for the particles' (unweighted) support: `_supported` True",
+        (*ESTIMATE_TESTS, "tests/test_demo_seeds.py"),
+    ),
+    Mutation(
+        "reset-gaussian-map-term-kept",
+        "haskond/**/*.py",
+        r"map_var = self\.estimator\.map_var_m2\n(\s*)if map_var > 0\.0:",
+        r"map_var = self.estimator.map_var_m2\n\1if False:",
+        "`reset_gaussian` no longer subtracts the map term from the covariance handed back",
+        FILTER_TESTS,
+    ),
+    Mutation(
+        "detection-term-sign",
+        "haskond/**/*.py",
+        r"c_obs = c_obs \+ np\.log\(p_det\) - miss",
+        "c_obs = c_obs - np.log(p_det) - miss",
+        "the sign of a detected AP's detection-rate term log(p_det) flipped",
+        (*MEAS_TESTS, BEHAVIOUR),
+    ),
+    Mutation(
+        "detection-beta-prior-dropped",
+        "haskond/**/*.py",
+        r"return \(c \+ prior_scans \* p_ap\) / \(n \+ prior_scans\)",
+        "return c / n",
+        "the Beta prior of the landmarks' detection rates dropped (raw c / n)",
+        (*MEAS_TESTS, BEHAVIOUR),
+    ),
+    Mutation(
+        "recovery-outliers-learnt",
+        "haskond/**/*.py",
+        r"if d > self\.gap_lo \* std:",
+        "if False:",
+        "the recovery trigger learns an outlying gap at full weight (a lost spell becomes normal)",
+        (*RECOVERY_TESTS, *FILTER_TESTS),
     ),
 )
 

@@ -72,3 +72,23 @@ def test_converged_needs_the_particles_not_only_one_scans_weights(sd_m: float) -
     assert not pose.converged
     b[0, :far] -= 6.0  # the same weights with every particle in the cluster: converged
     assert estimator(n, 0.0, 3.0).estimate(b, w, float(n), 0.0).converged
+
+
+@pytest.mark.parametrize("sd_m", [0.05, 0.3])
+def test_converged_needs_the_weight_not_only_the_particles(sd_m: float) -> None:
+    # The mirror case: 95 % of the particles in a tight cluster, but the last scans put
+    # 20 % of the weight on the 5 % at another place 6 m away. The particle support alone
+    # would flag the cluster; its share of the weight (about 0.8) must keep it unflagged.
+    n = 4000
+    b, _ = cloud(n, sd_m)
+    far = int(0.05 * n)
+    b[0, :far] += 6.0
+    w = np.empty(n, np.float32)
+    w[:far] = 0.2 / far
+    w[far:] = 0.8 / (n - far)
+    pose = estimator(n, 0.0, 3.0).estimate(b, w, 1.0 / float(np.sum(w * w)), 0.0)
+    assert math.hypot(pose.x - 10.0, pose.y - 10.0) < 0.2  # the cluster, not the mean
+    assert pose.cluster_weight == pytest.approx(0.8, abs=0.02)
+    assert not pose.converged
+    w.fill(1.0 / n)  # the same particles, equal weights: 95 % of the weight, converged
+    assert estimator(n, 0.0, 3.0).estimate(b, w, float(n), 0.0).converged
