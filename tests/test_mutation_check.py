@@ -4,6 +4,7 @@ matches nothing is reported as such, and pytest's failures are read back."""
 from __future__ import annotations
 
 import importlib.util
+import re
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -81,3 +82,16 @@ def test_check_runs_the_tests_in_the_copy(
         assert o.caught_by == "tests/test_calc.py::test_double"
     assert o.files == ({} if status == "pattern not found" else {"haskond/calc.py": 1})
     assert (tiny_tree / "haskond" / "calc.py").read_text(encoding="utf-8") == before  # restored
+
+
+@pytest.mark.parametrize("m", mc.MUTATIONS, ids=lambda m: m.name)
+def test_every_mutation_still_applies_to_the_tree(m: object) -> None:
+    # a refactor that moves the mutated code makes the check report "pattern not found"
+    # (never "caught"); this says so at once, without running the mutation
+    assert isinstance(m, mc.Mutation)
+    hits = {
+        str(p.relative_to(ROOT)): len(re.findall(m.regex, p.read_text(encoding="utf-8")))
+        for p in sorted(ROOT.glob(m.glob))
+    }
+    assert sum(hits.values()) > 0, f"{m.name}: its regex matches nothing under {m.glob}"
+    assert m.tests and all((ROOT / t.split("::")[0]).is_file() for t in m.tests), m.tests
