@@ -72,6 +72,9 @@ log = logging.getLogger(__name__)
 QUEUE_SIZE = 4096
 """Items (DSK chunks, scans, initial poses); at 50 Hz frames that is over a minute."""
 TICK_S = 0.1
+SERIAL_COALESCE_S = 0.04
+"""The serial reader gathers bytes for this long after the first one (two DSK frames at 50
+Hz): half as many events for the core, each stamped when its last byte was read."""
 """The loop's housekeeping period (status, persistence, watchdog, reload)."""
 STATE_FILE = "pose.json"
 STATUS_LINE_S = 1.0
@@ -608,6 +611,7 @@ class Daemon:
             queue=self.queue,
             baudrate=cfg.serial.baud,
             silence_timeout_s=cfg.serial.silence_timeout_s,
+            coalesce_s=SERIAL_COALESCE_S,
         )
         self.reader.start()
         if cfg.wifi.iface:

@@ -87,6 +87,7 @@ class SerialReader:
         clock: Callable[[], float] = time.monotonic,
         exclusive: bool = True,
         flush_on_open: bool = False,
+        coalesce_s: float = 0.0,
     ) -> None:
         if on_bytes is not None and queue is not None:
             raise ValueError("give on_bytes or queue, not both")
@@ -102,6 +103,7 @@ class SerialReader:
         self.chunk_size = chunk_size
         self.exclusive = exclusive
         self.flush_on_open = flush_on_open
+        self.coalesce_s = coalesce_s
         self._clock = clock
         self.queue: Queue[DskBytes] | None
         if on_bytes is None:
@@ -194,6 +196,8 @@ class SerialReader:
         try:
             data: bytes = ser.read(1)  # waits up to read_timeout_s for the first byte
             if data:
+                if self.coalesce_s > 0.0:  # let the frames behind it arrive: fewer, larger chunks
+                    self._stop.wait(self.coalesce_s)
                 waiting = ser.in_waiting
                 if waiting:
                     data += ser.read(min(waiting, self.chunk_size))

@@ -122,6 +122,28 @@ def test_reads_frames_through_pyserial(link: Path) -> None:
     assert not reader.running
 
 
+def test_coalescing_gathers_the_frames_behind_the_first_byte(link: Path) -> None:
+    # Frames written 5 ms apart, the reader told to gather for 0.3 s after a chunk's first
+    # byte: each burst of 4 arrives as one event (a 60x margin over the writes' spacing),
+    # every frame intact and in order. The daemon uses 40 ms (two DSK frames at 50 Hz).
+    dev = PtyDevice()
+    point(link, dev.path)
+    sink = Collector()
+    frames = sim_frames(12)
+    reader = make_reader(link, sink, coalesce_s=0.3).start(require_open=True)
+    try:
+        for burst in range(3):
+            for f in frames[4 * burst : 4 * burst + 4]:
+                dev.write(encode_frame(f))
+                time.sleep(0.005)
+            wait_for(lambda b=burst: sink.count() == 4 * b + 4, "the burst")
+    finally:
+        reader.stop()
+        dev.unplug()
+    assert sink.frames == frames
+    assert len(sink.events) == 3, [len(e.data) for e in sink.events]
+
+
 def test_garbage_on_the_line(link: Path) -> None:
     dev = PtyDevice()
     point(link, dev.path)
