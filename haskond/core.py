@@ -217,6 +217,7 @@ class Localizer:
         self._truth: Truth | None = None
         self._last_scan_t: float | None = None  # end time of the last applied scan
         self._last_rss: dict[str, float] | None = None  # readings of the last parsed scan
+        self._last_estimate: Pose | None = None  # at the filter's time, of the last record
 
     # -- state ------------------------------------------------------------------------------
 
@@ -257,9 +258,14 @@ class Localizer:
     def set_pose(
         self, x_m: float, y_m: float, theta_rad: float, cov: Sequence[float] | np.ndarray
     ) -> None:
-        """Re-draw the particles around a pose (3 x 3 ``cov``, m², m·rad, rad²); pending
-        odometry is dropped (it led to the old belief)."""
-        self._pending = (0.0, 0.0, 0.0)
+        """Re-draw the particles around a pose (3 x 3 ``cov``, m², m·rad, rad²) taken to hold
+        at the latest odometry received; the pending odometry is dropped (it led to the old
+        belief)."""
+        hist = self._hist
+        if hist:
+            self._t_filter = hist[-1][0]
+            hist.clear()
+        self._last_estimate = None
         self.filter.reset_gaussian(x_m, y_m, theta_rad, cov)
 
     def set_map(self, radio_map: RadioMap, min_sigma_m: float = 0.1) -> None:
@@ -275,7 +281,22 @@ class Localizer:
         cov = np.array(est.cov, dtype=np.float64)
         floor = np.diag([min_sigma_m**2, min_sigma_m**2, 0.05**2])
         cov = 0.5 * (cov + cov.T) + floor
+        self._last_estimate = None
         self.filter.reset_gaussian(est.x, est.y, est.theta, cov)
+
+    def record_now(self, t_s: float) -> PoseRecord:
+        """A record of the filter's estimate now (after a reset), carried forward by the
+        pending odometry like every record; it counts as a record."""
+        return self._record(t_s, 0, 0, None)
+
+    def pose_now(self) -> Pose | None:
+        """The last record's estimate carried forward by the odometry pending *now*
+        (between filter updates), without a new estimate (which would move the estimate
+        stage's state and part live from replay); None before the first record or after
+        a reset until the next record."""
+        if self._last_estimate is None:
+            return None
+        return ahead(self._last_estimate, self.pending_motion, self.map.bounds)
 
     # -- events -----------------------------------------------------------------------------
 
@@ -481,7 +502,8 @@ class Localizer:
             pair = (truth.x, truth.y, truth.theta)
             self.core_stats.records_with_truth += 1
         self.core_stats.records += 1
-        pose = ahead(self.filter.estimate(), self.pending_motion, self.map.bounds)
+        self._last_estimate = self.filter.estimate()
+        pose = ahead(self._last_estimate, self.pending_motion, self.map.bounds)
         return PoseRecord(t_s, pose, scan_aps, matched_aps, pair, t_meas_s)
 
 

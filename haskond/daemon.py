@@ -50,7 +50,6 @@ from haskond.messages import (
     decode_saved,
     dumps,
     encode_saved,
-    extrapolate,
     parse_initial_pose,
     particles_message,
     pose_message,
@@ -505,7 +504,6 @@ class Daemon:
         self._last_scan_t: float | None = None
         self._last_pub_t = -math.inf  # any pose message
         self._last_filter_pub_t = -math.inf  # a filter pose (odometry ones fill in between)
-        self._last_record: PoseRecord | None = None
         self._pending_pose: str | None = None
         self._last_converged: PoseRecord | None = None
         self._persisted: PoseRecord | None = None  # the record last handed to the writer
@@ -758,13 +756,13 @@ class Daemon:
             not records
             and isinstance(event, DskBytes)
             and self.cfg.mqtt.odometry_poses
-            and self._last_record is not None
             and event.t_s - self._last_pub_t >= 1.0 / self.cfg.mqtt.pose_rate_hz
         ):
             # between filter poses: the last estimate moved on by the pending odometry
-            pose = extrapolate(self._last_record.pose, loc.pending_motion)
-            self.stats.odometry_poses += 1
-            self._publish_pose(pose, event.t_s, 0, "odometry")
+            pose = loc.pose_now()
+            if pose is not None:
+                self.stats.odometry_poses += 1
+                self._publish_pose(pose, event.t_s, 0, "odometry")
 
     def _health(self, now: float) -> Health:
         loc = self.localizer
@@ -782,7 +780,6 @@ class Daemon:
 
     def _on_record(self, rec: PoseRecord) -> None:
         self.stats.poses += 1
-        self._last_record = rec
         pose = rec.pose
         if pose.converged:
             self._ever_converged = True
@@ -841,9 +838,8 @@ class Daemon:
         loc = self.localizer
         assert loc is not None
         t_s = self._last_odom_t if self._last_odom_t is not None else self._clock()
-        self._last_record = None
         self._last_filter_pub_t = -math.inf
-        self._on_record(PoseRecord(t_s, loc.filter.estimate(), 0, 0))
+        self._on_record(loc.record_now(t_s))
 
     # -- housekeeping -----------------------------------------------------------------------
 

@@ -15,7 +15,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from haskond.odometry import compose
 from haskond.pose import Pose
 
 FRAME_ID = "map"
@@ -59,7 +58,8 @@ def pose_message(
     """The ``rfkon/<robot>/pose`` object (DESIGN.md fields first, then extras).
 
     ``source`` "filter": the filter's estimate after a scan update or a prediction;
-    "odometry": that estimate moved on by the odometry since (see :func:`extrapolate`).
+    "odometry": that estimate moved on by the odometry since
+    (``haskond.core.Localizer.pose_now``).
     """
     return {
         "stamp": stamp,
@@ -83,23 +83,6 @@ def pose_message(
         "source": source,
         "seq": seq,
     }
-
-
-def extrapolate(pose: Pose, motion: tuple[float, float, float]) -> Pose:
-    """``pose`` moved by the robot-frame increment ``motion`` (dx_m, dy_m, dtheta_rad) of
-    the odometry not yet given to the filter. Covariance and health stay the estimate's
-    (the odometry's own growth over a fraction of a second is ignored)."""
-    x, y, th = compose((pose.x, pose.y, pose.theta), motion)
-    return Pose(
-        x,
-        y,
-        math.remainder(th, 2.0 * math.pi),
-        pose.cov,
-        pose.converged,
-        pose.ess,
-        pose.n_particles,
-        pose.cluster_weight,
-    )
 
 
 def status_online(

@@ -114,6 +114,46 @@ def test_scan_is_applied_at_the_mean_reading_time(
     assert loc.stats["filter"]["updates"] == 1
 
 
+def test_odometry_poses_carry_the_last_estimate_by_the_pending_motion_once(
+    paper_map: RadioMap,
+) -> None:
+    """pose_now() (the daemon's poses between scans) is the last record's estimate moved on
+    by the odometry pending *now*: right after a record it is the record's pose (the
+    0.75 m pending then is not applied twice), and 1 s later 0.5 m further on."""
+    loc = localizer(paper_map)
+    assert loc.pose_now() is None
+    events = straight(0.5, 5.0)
+    before = [e for e in events if e.t_s <= 4.0]
+    for ev in before:
+        loc.handle(ev)
+    (rec,) = loc.handle(scan(paper_map, 4.0, [2500, 2000, 1500, 1000, 500], 1.0))
+    now = loc.pose_now()
+    assert now is not None and (now.x, now.y) == (rec.pose.x, rec.pose.y)
+    for ev in events[len(before) :]:
+        loc.handle(ev)
+    later = loc.pose_now()
+    assert later is not None
+    assert math.hypot(later.x - rec.pose.x, later.y - rec.pose.y) == pytest.approx(0.5, abs=0.02)
+
+
+def test_set_pose_drops_the_pending_odometry(
+    paper_map: RadioMap, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An initial pose holds at the latest odometry: the motion that led to the old belief
+    is not predicted onto the new one, and the next record starts from it."""
+    loc = localizer(paper_map)
+    for ev in straight(0.5, 4.0):
+        loc.handle(ev)
+    assert loc.pending_motion[0] > 1.5
+    loc.set_pose(5.0, 5.0, 0.0, np.diag([0.01, 0.01, 0.001]))
+    assert loc.pending_motion == (0.0, 0.0, 0.0) and loc.pose_now() is None
+    assert loc.filter_time_s == pytest.approx(4.0)
+    calls = spy_predict(loc, monkeypatch)
+    rec = loc.record_now(4.0)
+    assert math.hypot(rec.pose.x - 5.0, rec.pose.y - 5.0) < 0.2
+    assert calls == []
+
+
 def test_without_compensation_the_scan_is_applied_when_iw_returned(
     paper_map: RadioMap, monkeypatch: pytest.MonkeyPatch
 ) -> None:
