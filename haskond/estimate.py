@@ -50,7 +50,9 @@ class Estimator:
         *,
         mode: Literal["cluster", "mean"],
         cluster_cell_m: float,
+        spread_factor: float,
         map_var_m2: float,
+        still_scans_cap: int = 1,
         converged_radius_m: float,
         converged_weight: float,
         converged_support: float,
@@ -60,10 +62,13 @@ class Estimator:
         self.bounds = bounds
         self.n = n
         self.mode = mode
+        self.spread_factor = spread_factor
+        self.still_scans_cap = still_scans_cap
         self.map_var_m2 = map_var_m2
         self.converged_radius_m = converged_radius_m
         # the 95 % ellipse's semi-major axis is sqrt(CHI2_95 * largest variance)
-        self._var_max_m2 = converged_radius_m**2 / CHI2_2D_95 - map_var_m2
+        self._var_max_m2 = converged_radius_m**2 / CHI2_2D_95
+        self._radius_r2 = F32(converged_radius_m**2)
         self.converged_weight = converged_weight
         self.converged_support = converged_support
         self.converged_heading_after_m = converged_heading_after_m
@@ -78,6 +83,7 @@ class Estimator:
         self._hist_rows = np.zeros((nyc + 2, nxc), F32)
         self._hist_box = np.zeros((nyc, nxc), F32)
         self._center = np.zeros((2, 1), F32)
+        self._center2 = np.zeros((2, 1), F32)
         self._have_center = False
         self._cluster_r2 = F32((1.5 * cell) ** 2)
         self._wm = np.empty(n, F32)
@@ -96,13 +102,19 @@ class Estimator:
         self._have_center = False
 
     def estimate(
-        self, b: NDArray[np.float32], w: NDArray[np.float32], ess: float, travel_m: float
+        self,
+        b: NDArray[np.float32],
+        w: NDArray[np.float32],
+        ess: float,
+        travel_m: float,
+        still_scans: int = 1,
     ) -> Pose:
         """The point estimate with the whole set's 3 x 3 covariance (1-sigma squared).
 
         ``b`` is the ``(6, N)`` state (rows x, y, theta, then cos, sin written here, and a
         row of ones), ``w`` the weights, ``travel_m`` the distance moved since the last
-        reset (the heading rule of ``converged``).
+        reset (the heading rule of ``converged``), ``still_scans`` the scans taken since the
+        robot last moved to a new place (the covariance's inflation).
 
         ``"cluster"``: when the whole set is compact (1-sigma spread s at most a tenth of
         the cluster radius R) it is the whole set's mean: by Chebyshev at most s^2/R^2 (1%)
@@ -118,61 +130,69 @@ class Estimator:
         mx, my = self._inside(float(mom[0]) / total, float(mom[1]) / total)
         mth = math.atan2(float(mom[4]), float(mom[3]))
         cov = self._covariance(b, w, mx, my, mth, total)
+        spread2 = float(cov[0, 0] + cov[1, 1])  # the particles' (before inflation)
+        self._inflate(cov, still_scans)
         n = self.n
-        spread2 = max(float(cov[0, 0] + cov[1, 1]) - 2.0 * self.map_var_m2, 0.0)  # particles'
-        heading_r = math.hypot(float(mom[3]), float(mom[4])) / total
         if self.mode == "mean":
-            converged = self._tight(_var_max(cov) - self.map_var_m2) and self._heading_ok(
-                heading_r, travel_m
-            )
+            converged = self._converged(b, w, mx, my, cov, travel_m, total)
             return Pose(mx, my, mth, cov, converged, ess, n, 1.0)
         r2 = float(self._cluster_r2)
         if spread2 <= 0.01 * r2:
             self._center[0, 0], self._center[1, 0] = mx, my
             self._have_center = True
-            weight = 1.0 - spread2 / r2
-            converged = (
-                weight >= self.converged_weight
-                and self._tight(_var_max(cov) - self.map_var_m2)
-                and self._heading_ok(heading_r, travel_m)
-                and self._supported(b)
-            )
-            return Pose(mx, my, mth, cov, converged, ess, n, weight)
+            converged = self._converged(b, w, mx, my, cov, travel_m, total)
+            return Pose(mx, my, mth, cov, converged, ess, n, 1.0 - spread2 / r2)
         if not self._have_center:
             self._center[0, 0], self._center[1, 0] = mx, my
         steps = 1 if self._have_center else 2
-        cx, cy, cth, weight, radius, hr = self._mean_shift(b, w, steps, total)
+        cx, cy, cth, weight = self._mean_shift(b, w, steps, total)
         if weight < 0.5:  # another mode may be heavier: look for it
             self._densest_block(b, w)
             alt = self._mean_shift(b, w, 2, total)
             if alt[3] > weight:
-                cx, cy, cth, weight, radius, hr = alt
+                cx, cy, cth, weight = alt
             else:
                 self._center[0, 0], self._center[1, 0] = cx, cy
         self._have_center = True
-        # the cluster's largest variance is at most its radius^2 (the trace)
-        converged = (
-            weight >= self.converged_weight
-            and self._tight(radius * radius)
-            and self._heading_ok(hr, travel_m)
-            and self._supported(b)
-        )
         cx, cy = self._inside(cx, cy)
+        converged = self._converged(b, w, cx, cy, cov, travel_m, total)
         return Pose(cx, cy, cth, cov, converged, ess, n, weight)
 
-    def _supported(self, b: NDArray[np.float32]) -> bool:
-        """At least ``converged_support`` of the particles (unweighted) lie within the
-        cluster radius of the current centre. Asked only when the rest of the rule holds."""
-        tmp2, d2 = self._tmp2, self._d2
-        np.subtract(b[:2], self._center, out=tmp2)
+    def _converged(
+        self,
+        b: NDArray[np.float32],
+        w: NDArray[np.float32],
+        x_m: float,
+        y_m: float,
+        cov: NDArray[np.float64],
+        travel_m: float,
+        total: float,
+    ) -> bool:
+        """The ``converged`` rule about the estimate ``(x_m, y_m)``: the reported 95 %
+        ellipse fits in the promised radius R; within R lie ``converged_weight`` of the
+        weight and ``converged_support`` of the particles; a moving robot's heading there
+        is concentrated. The disc is only measured when the ellipse fits."""
+        if not self._tight(_var_max(cov)):
+            return False
+        c, tmp2, d2, mask, wm = self._center2, self._tmp2, self._d2, self._mask, self._wm
+        c[0, 0], c[1, 0] = x_m, y_m
+        np.subtract(b[:2], c, out=tmp2)
         np.multiply(tmp2, tmp2, out=tmp2)
         np.add(tmp2[0], tmp2[1], out=d2)
-        np.less_equal(d2, self._cluster_r2, out=self._mask)
-        return int(np.count_nonzero(self._mask)) >= self.converged_support * self.n
+        np.less_equal(d2, self._radius_r2, out=mask)
+        if int(np.count_nonzero(mask)) < self.converged_support * self.n:
+            return False
+        np.multiply(w, mask, out=wm)
+        mom = np.dot(b, wm, out=self._mom_c)
+        weight = float(mom[5])
+        if not weight > 0.0 or weight < self.converged_weight * total:
+            return False
+        heading_r = math.hypot(float(mom[3]), float(mom[4])) / weight
+        return self._heading_ok(heading_r, travel_m)
 
     def _tight(self, var_m2: float) -> bool:
-        """The 95 % ellipse of particle variance ``var_m2`` (largest axis, m^2) plus the map
-        term fits in the promised radius."""
+        """The 95 % ellipse of a reported covariance whose largest x-y variance is ``var_m2``
+        (m^2) fits in the promised radius."""
         return var_m2 <= self._var_max_m2
 
     def _heading_ok(self, resultant: float, travel_m: float) -> bool:
@@ -208,15 +228,26 @@ class Estimator:
         if total != 1.0:
             c64 *= 1.0 / total
         c64[1, 0], c64[2, 0], c64[2, 1] = c64[0, 1], c64[0, 2], c64[1, 2]  # exactly symmetric
-        c64[0, 0] += self.map_var_m2
-        c64[1, 1] += self.map_var_m2
         return c64
+
+    def _inflate(self, cov: NDArray[np.float64], still_scans: int) -> None:
+        """The particles' covariance to the reported one, in place: D cov D with
+        D = diag(sqrt(a), sqrt(a), 1), a = ``spread_factor`` x sqrt(min(still_scans, cap))
+        (x-y block x a, the x-theta and y-theta terms x sqrt(a): positive semi-definite
+        kept), then the map term on the x and y variances."""
+        a = self.spread_factor * math.sqrt(min(max(still_scans, 1), self.still_scans_cap))
+        if a != 1.0:
+            cov[:2, :2] *= a
+            r = math.sqrt(a)
+            cov[:2, 2] *= r
+            cov[2, :2] *= r
+        cov[0, 0] += self.map_var_m2
+        cov[1, 1] += self.map_var_m2
 
     def _mean_shift(
         self, b: NDArray[np.float32], w: NDArray[np.float32], steps: int, total: float
-    ) -> tuple[float, float, float, float, float, float]:
-        """Mean-shift steps from the centre: (x, y, theta, weight fraction, radius m,
-        heading resultant length)."""
+    ) -> tuple[float, float, float, float]:
+        """Mean-shift steps from the centre: (x, y, theta, weight fraction)."""
         c, wm, d2, tmp2 = self._center, self._wm, self._d2, self._tmp2
         mom = self._mom_c
         weight = 0.0
@@ -229,13 +260,11 @@ class Estimator:
             np.dot(b, wm, out=mom)
             weight = float(mom[5])
             if weight <= 0.0:
-                return float(c[0, 0]), float(c[1, 0]), 0.0, 0.0, math.inf, 0.0
+                return float(c[0, 0]), float(c[1, 0]), 0.0, 0.0
             c[0, 0] = float(mom[0]) / weight
             c[1, 0] = float(mom[1]) / weight
-        radius = math.sqrt(max(float(np.dot(wm, d2)) / weight, 0.0))
         cth = math.atan2(float(mom[4]), float(mom[3]))
-        heading_r = math.hypot(float(mom[3]), float(mom[4])) / weight
-        return float(c[0, 0]), float(c[1, 0]), cth, min(1.0, weight / total), radius, heading_r
+        return float(c[0, 0]), float(c[1, 0]), cth, min(1.0, weight / total)
 
     def _densest_block(self, b: NDArray[np.float32], w: NDArray[np.float32]) -> None:
         """Put the centre at the centre of the heaviest 3 x 3 block of cluster cells."""

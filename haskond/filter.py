@@ -12,7 +12,8 @@ The default configuration differs from the paper's (``paper=True``) as documente
 measurement model with a robust, tempered, detection-aware likelihood, systematic
 resampling, sensor resetting when the belief explains the recent scans worse than the best
 landmark by much more than a correct belief does, the mean of the strongest cluster as the
-point estimate, and a covariance with a map term (``cov_map_factor``).
+point estimate, and a covariance calibrated for real floors (``cov_spread_factor``,
+``cov_map_factor``).
 
 Stages, each owning its buffers: :class:`haskond.motion.MotionModel` (predict),
 :class:`haskond.measurement.MeasurementModel` (score), :class:`haskond.resample.Resampler`,
@@ -81,19 +82,24 @@ class FilterOptions:
         estimate: ``"cluster"`` (weighted mean of the strongest cluster) or ``"mean"``.
         cluster_cell_m: the cluster histogram's cell; the cluster is the particles within
             1.5 cells of its mode.
-        cov_map_factor: the pose covariance is the particles' plus ``cov_map_factor`` x
-            (median landmark spacing)^2 on x and on y: the map and model error a particle
-            cloud does not show (0.6, calibrated for 95 % coverage on three real floors,
-            ``docs/filter.md``; 0 in the paper preset).
+        cov_spread_factor, cov_still_scans, cov_map_factor: the pose covariance is the
+            particles' with its x-y block multiplied by ``cov_spread_factor`` x sqrt(min(n,
+            ``cov_still_scans``)) (the x-theta and y-theta terms by its square root), n the
+            scans since the robot last moved half a landmark spacing, plus
+            ``cov_map_factor`` x (median landmark spacing)^2 on x and on y. Consecutive
+            scans share the map's and the model's errors, most of all scans taken at one
+            place, so the posterior is narrower than the error it makes; and a map known at
+            landmarks has an error a particle cloud does not show (3.0, 4 and 0.10,
+            calibrated for 95 % coverage on three real floors, ``docs/filter.md``; 1, 1
+            and 0 in the paper preset).
         converged_radius_m: the radius (m) ``converged`` promises: the reported 95 %
-            ellipse (of the cluster) fits in it; None: ``converged_radius_spacings`` x the
-            median landmark spacing (the map's resolution sets what can be promised).
-            ``converged`` also needs at least ``converged_weight`` of the weight and
-            ``converged_support`` of the particles (unweighted) in the cluster; once the
-            robot has moved ``converged_heading_after_m`` since the last
-            reset (a moving robot's heading matters and can be known), also a concentrated
-            cluster heading: mean resultant length at least ``converged_heading_r`` (0.9:
-            about 26 degrees).
+            ellipse fits in it; None: ``converged_radius_spacings`` x the median landmark
+            spacing (the map's resolution sets what can be promised). ``converged`` also
+            needs at least ``converged_weight`` of the weight and ``converged_support`` of
+            the particles (unweighted) within that radius of the estimate; once the robot
+            has moved ``converged_heading_after_m`` since the last reset (a moving robot's
+            heading matters and can be known), also a concentrated heading there: mean
+            resultant length at least ``converged_heading_r`` (0.9: about 26 degrees).
     """
 
     resampling: Literal["systematic", "multinomial"] = "systematic"
@@ -114,9 +120,11 @@ class FilterOptions:
     ess_floor: float = 0.0
     estimate: Literal["cluster", "mean"] = "cluster"
     cluster_cell_m: float = 1.0
-    cov_map_factor: float = 0.6
+    cov_spread_factor: float = 3.0
+    cov_still_scans: int = 4
+    cov_map_factor: float = 0.10
     converged_radius_m: float | None = None
-    converged_radius_spacings: float = 3.0
+    converged_radius_spacings: float = 4.0
     converged_weight: float = 0.9
     converged_support: float = 0.9
     converged_heading_after_m: float = 0.5
@@ -132,6 +140,8 @@ class FilterOptions:
             noise="fresh",
             recovery="off",
             estimate="mean",
+            cov_spread_factor=1.0,
+            cov_still_scans=1,
             cov_map_factor=0.0,
         )
 
@@ -207,6 +217,12 @@ class ParticleFilter:
             raise ValueError("resample_threshold must be >= 0")
         if fo.cluster_cell_m <= 0:
             raise ValueError("cluster_cell_m must be > 0")
+        if not fo.cov_spread_factor > 0:
+            raise ValueError("cov_spread_factor must be > 0")
+        if not fo.cov_map_factor >= 0:
+            raise ValueError("cov_map_factor must be >= 0")
+        if fo.cov_still_scans < 1:
+            raise ValueError("cov_still_scans must be >= 1")
         self.map = radio_map
         self.n = n
         self.stats = FilterStats()
@@ -265,6 +281,8 @@ class ParticleFilter:
             n,
             mode=fo.estimate,
             cluster_cell_m=fo.cluster_cell_m,
+            spread_factor=fo.cov_spread_factor,
+            still_scans_cap=fo.cov_still_scans,
             map_var_m2=fo.cov_map_factor * spacing_m**2,
             converged_radius_m=self.converged_radius_m,
             converged_weight=fo.converged_weight,
@@ -276,6 +294,9 @@ class ParticleFilter:
         self._uniform = True
         self._travel_m = 0.0
         self._moved_m = 0.0
+        self._still_m = 0.0
+        self._still_scans = 0
+        self._still_after_m = 0.5 * spacing_m
         self.reset_uniform()
 
     # -- state access -----------------------------------------------------------------------
@@ -323,20 +344,22 @@ class ParticleFilter:
     def reset_gaussian(self, x_m: float, y_m: float, theta_rad: float, cov: ArrayLike) -> None:
         """Particles drawn around a pose with a 3 x 3 covariance (m^2, rad^2); equal weights.
 
-        ``cov`` is a pose covariance in the sense :meth:`estimate` reports one (particle
-        spread plus the map term ``cov_map_factor`` x spacing^2 on x and y), so a pose handed
-        back (a map swap, a restart, an initial pose) is not widened by the map term twice:
-        the particles get ``cov`` less the map term, each position variance at least a
-        twentieth of the one asked for (scaled as D cov D with a diagonal D, so the
-        correlations and positive definiteness are kept).
+        ``cov`` is a pose covariance in the sense :meth:`estimate` reports one (the
+        particles' x-y spread x ``cov_spread_factor`` plus the map term ``cov_map_factor`` x
+        spacing^2 on x and y), so a pose handed back (a map swap, a restart, an initial
+        pose) is not widened twice: each position variance v becomes
+        max(v - map term, v / 20) / ``cov_spread_factor`` (scaled as D cov D with a diagonal
+        D, so the correlations and positive definiteness are kept).
         """
         c = np.array(cov, dtype=np.float64).reshape(3, 3)
         map_var = self.estimator.map_var_m2
-        if map_var > 0.0:
+        spread = self.estimator.spread_factor
+        if map_var > 0.0 or spread != 1.0:
             scale = np.ones(3)
             for i in (0, 1):
                 if c[i, i] > 0.0:
-                    scale[i] = math.sqrt(max(c[i, i] - map_var, 0.05 * c[i, i]) / c[i, i])
+                    kept = max(c[i, i] - map_var, 0.05 * c[i, i]) / spread
+                    scale[i] = math.sqrt(kept / c[i, i])
             c *= np.outer(scale, scale)
         chol = np.linalg.cholesky(c + 1e-12 * np.eye(3))
         draws = chol @ self._rng.standard_normal((3, self.n))
@@ -353,6 +376,8 @@ class ParticleFilter:
         self._units_stale = True
         self._travel_m = 0.0
         self._moved_m = 0.0
+        self._still_m = 0.0
+        self._still_scans = 0
         self.estimator.reset()
         self.recovery.reset()
 
@@ -374,6 +399,7 @@ class ParticleFilter:
         step_m = math.hypot(dx_m, dy_m)
         self._travel_m += step_m
         self._moved_m += step_m
+        self._still_m += step_m
         self.motion.apply(self._buf, dx_m, dy_m, dtheta_rad, self._rng)
         self._clamp()
         self._units_stale = True
@@ -411,6 +437,10 @@ class ParticleFilter:
             self.stats.no_common_ap += 1
             return False
         self.stats.updates += 1
+        if self._still_scans == 0 or self._still_m >= self._still_after_m:
+            self._still_scans, self._still_m = 1, 0.0  # a new place: its own map error
+        else:
+            self._still_scans += 1
         model.set_scan_all(aps, values)
         if self._units_stale:
             model.units_of(self._buf[:2])
@@ -503,4 +533,6 @@ class ParticleFilter:
     def estimate(self) -> Pose:
         """The point estimate with the whole set's 3 x 3 covariance (1-sigma squared):
         :meth:`haskond.estimate.Estimator.estimate`."""
-        return self.estimator.estimate(self._buf, self._w, self.ess, self._travel_m)
+        return self.estimator.estimate(
+            self._buf, self._w, self.ess, self._travel_m, self._still_scans
+        )

@@ -12,9 +12,10 @@ from haskond.estimate import CHI2_2D_95, Estimator
 BOUNDS = (0.0, 0.0, 20.0, 20.0)
 
 
-def estimator(n: int, map_var_m2: float, radius_m: float) -> Estimator:
+def estimator(n: int, map_var_m2: float, radius_m: float, spread: float = 1.0) -> Estimator:
     return Estimator(
-        BOUNDS, n, mode="cluster", cluster_cell_m=1.0, map_var_m2=map_var_m2,
+        BOUNDS, n, mode="cluster", cluster_cell_m=1.0, spread_factor=spread,
+        map_var_m2=map_var_m2,
         converged_radius_m=radius_m, converged_weight=0.9, converged_support=0.9,
         converged_heading_after_m=0.5, converged_heading_r=0.9,
     )  # fmt: skip
@@ -30,22 +31,47 @@ def cloud(n: int, sd_m: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return b, np.full(n, 1.0 / n, np.float32)
 
 
-def test_covariance_is_the_particles_plus_the_map_term() -> None:
+def test_covariance_is_the_particles_times_the_spread_factor_plus_the_map_term() -> None:
     b, w = cloud(4000, 0.3)
+    b[2] += 0.2 * (b[0] - 10.0)  # a heading correlated with x: the x-theta term is not 0
     plain = estimator(4000, 0.0, 5.0).estimate(b, w, 4000.0, 0.0).cov
-    calibrated = estimator(4000, 0.7, 5.0).estimate(b, w, 4000.0, 0.0).cov
-    np.testing.assert_allclose(calibrated - plain, np.diag([0.7, 0.7, 0.0]), atol=1e-9)
+    calibrated = estimator(4000, 0.7, 5.0, spread=3.0).estimate(b, w, 4000.0, 0.0).cov
     assert plain[0, 0] == pytest.approx(0.09, rel=0.1)
+    assert abs(plain[0, 2]) > 0.01
+    want = plain.copy()
+    want[:2, :2] = 3.0 * plain[:2, :2] + 0.7 * np.eye(2)
+    want[:2, 2] *= math.sqrt(3.0)
+    want[2, :2] *= math.sqrt(3.0)
+    np.testing.assert_allclose(calibrated, want, rtol=1e-6, atol=1e-9)
+    assert np.all(np.linalg.eigvalsh(calibrated) > 0)  # D cov D keeps it positive definite
 
 
 @pytest.mark.parametrize("sd_m", [0.05, 0.3])  # the compact path and the mean-shift path
-def test_converged_when_the_95_ellipse_fits_the_promised_radius(sd_m: float) -> None:
+@pytest.mark.parametrize("spread", [1.0, 3.0])
+def test_converged_when_the_95_ellipse_fits_the_promised_radius(sd_m: float, spread: float) -> None:
     b, w = cloud(4000, sd_m)
     map_var = 0.2
-    # the 95 % radius of the cluster: sqrt(chi2 * (particle variance + map term))
-    need = math.sqrt(CHI2_2D_95 * (2 * sd_m**2 + map_var))
-    assert estimator(4000, map_var, 1.2 * need).estimate(b, w, 4000.0, 0.0).converged
-    assert not estimator(4000, map_var, 0.6 * need).estimate(b, w, 4000.0, 0.0).converged
+    # the reported 95 % radius: sqrt(chi2 * (spread x particle variance + map term))
+    need = math.sqrt(CHI2_2D_95 * (spread * sd_m**2 + map_var))
+    assert estimator(4000, map_var, 1.15 * need, spread).estimate(b, w, 4000.0, 0.0).converged
+    assert not estimator(4000, map_var, 0.85 * need, spread).estimate(b, w, 4000.0, 0.0).converged
+
+
+def test_an_elongated_corridor_belief_converges_when_its_ellipse_fits() -> None:
+    # A belief along a corridor (sd 1.0 m along x, 0.1 m across) holds under 90 % (87 %) of
+    # its weight within any 1.5 m cluster, yet its 95 % ellipse (semi-major 2.45 m) fits a
+    # 3 m promise: the flag is judged within the promised radius, not the cluster's.
+    n = 4000
+    rng = np.random.default_rng(1)
+    b = np.zeros((6, n), np.float32)
+    b[0] = 10.0 + 1.0 * rng.standard_normal(n)
+    b[1] = 10.0 + 0.1 * rng.standard_normal(n)
+    b[5] = 1.0
+    w = np.full(n, 1.0 / n, np.float32)
+    pose = estimator(n, 0.0, 3.0).estimate(b, w, float(n), 0.0)
+    assert pose.cluster_weight < 0.9
+    assert pose.converged
+    assert not estimator(n, 0.0, 2.0).estimate(b, w, float(n), 0.0).converged
 
 
 def test_a_map_term_beyond_the_promise_never_converges() -> None:
@@ -77,18 +103,34 @@ def test_converged_needs_the_particles_not_only_one_scans_weights(sd_m: float) -
 @pytest.mark.parametrize("sd_m", [0.05, 0.3])
 def test_converged_needs_the_weight_not_only_the_particles(sd_m: float) -> None:
     # The mirror case: 95 % of the particles in a tight cluster, but the last scans put
-    # 20 % of the weight on the 5 % at another place 6 m away. The particle support alone
-    # would flag the cluster; its share of the weight (about 0.8) must keep it unflagged.
+    # 12 % of the weight on the 5 % at another place 4.6 m away, just beyond the promised
+    # 4 m. The whole set's 95 % ellipse still fits (variance about 0.12 x 0.88 x 4.6^2 =
+    # 2.2 m^2: semi-major 3.7 m) and the particle support alone would flag it; the weight
+    # within the radius (0.88) must keep it unflagged.
     n = 4000
     b, _ = cloud(n, sd_m)
     far = int(0.05 * n)
-    b[0, :far] += 6.0
+    b[0, :far] += 4.6
     w = np.empty(n, np.float32)
-    w[:far] = 0.2 / far
-    w[far:] = 0.8 / (n - far)
-    pose = estimator(n, 0.0, 3.0).estimate(b, w, 1.0 / float(np.sum(w * w)), 0.0)
+    w[:far] = 0.12 / far
+    w[far:] = 0.88 / (n - far)
+    pose = estimator(n, 0.0, 4.0).estimate(b, w, 1.0 / float(np.sum(w * w)), 0.0)
     assert math.hypot(pose.x - 10.0, pose.y - 10.0) < 0.2  # the cluster, not the mean
-    assert pose.cluster_weight == pytest.approx(0.8, abs=0.02)
+    assert pose.cluster_weight == pytest.approx(0.88, abs=0.02)
     assert not pose.converged
     w.fill(1.0 / n)  # the same particles, equal weights: 95 % of the weight, converged
-    assert estimator(n, 0.0, 3.0).estimate(b, w, float(n), 0.0).converged
+    assert estimator(n, 0.0, 4.0).estimate(b, w, float(n), 0.0).converged
+
+
+def test_scans_at_one_place_widen_the_reported_spread_up_to_the_cap() -> None:
+    b, w = cloud(4000, 0.3)
+    est = Estimator(
+        BOUNDS, 4000, mode="cluster", cluster_cell_m=1.0, spread_factor=3.0, map_var_m2=0.0,
+        still_scans_cap=4, converged_radius_m=5.0, converged_weight=0.9,
+        converged_support=0.9, converged_heading_after_m=0.5, converged_heading_r=0.9,
+    )  # fmt: skip
+    plain = estimator(4000, 0.0, 5.0).estimate(b, w, 4000.0, 0.0).cov
+    for still, factor in ((1, 3.0), (2, 3.0 * math.sqrt(2)), (4, 6.0), (9, 6.0)):
+        cov = est.estimate(b, w, 4000.0, 0.0, still).cov
+        np.testing.assert_allclose(cov[:2, :2], factor * plain[:2, :2], rtol=1e-6)
+        assert cov[2, 2] == pytest.approx(plain[2, 2])

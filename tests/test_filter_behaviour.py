@@ -389,6 +389,7 @@ def test_cluster_estimate_is_the_strong_mode_only() -> None:
         model="nearest", likelihood="gaussian", sigma_dbm=1.0, sigma_min_dbm=0.5,
         use_map_std=False, temper=1.0, missing="ignore", resample_threshold=0.0,
         recovery="off", ess_floor=0.0, estimate="cluster", cluster_cell_m=1.0,
+        cov_spread_factor=1.0, cov_map_factor=0.0,  # the prior handed over as it is
     )  # fmt: skip
     pf = ParticleFilter(m, 20_000, seed=9, **opts)
     pf.reset_gaussian(*strong, 0.0, np.diag([1.5**2, 1.5**2, 0.01]))
@@ -406,3 +407,33 @@ def test_cluster_estimate_is_the_strong_mode_only() -> None:
     pose = pf.estimate()
     assert pose.error_m(*strong) < 0.1, (pose.x, pose.y)
     assert pose.cluster_weight == pytest.approx(share[strong], abs=0.01)
+
+
+def test_a_robot_standing_still_does_not_shrink_its_reported_spread_away() -> None:
+    # Scans taken at one place share that place's map error, so the reported spread of a
+    # standing robot is widened by sqrt(scans there), up to cov_still_scans (4: x 2); a
+    # move of half a landmark spacing (0.6 m here) starts a new place. The options change
+    # the reported covariance only: two filters with the same seed keep the same particles.
+    m = world_map()
+    scan = observe(world(), PAPER_ROBOT_XY_M, np.random.default_rng(3))
+    pfs = [ParticleFilter(m, 2000, seed=5, cov_still_scans=k) for k in (4, 1)]
+    map_var = pfs[0].estimator.map_var_m2
+
+    def ratio() -> float:
+        a, b = (pf.estimate() for pf in pfs)
+        assert (a.x, a.y, a.theta) == (b.x, b.y, b.theta)
+        return (a.cov[0, 0] - map_var) / (b.cov[0, 0] - map_var)
+
+    for pf in pfs:
+        pf.reset_gaussian(*PAPER_ROBOT_XY_M, 0.0, np.diag([0.5, 0.5, 0.01]))
+    seen = []
+    for _ in range(6):
+        for pf in pfs:
+            pf.predict(0.0, 0.0, 0.0)
+            pf.update(scan)
+        seen.append(ratio())
+    np.testing.assert_allclose(seen, [1.0, math.sqrt(2), math.sqrt(3), 2.0, 2.0, 2.0], rtol=1e-5)
+    for pf in pfs:
+        pf.predict(0.7, 0.0, 0.0)
+        pf.update(scan)
+    assert ratio() == pytest.approx(1.0, rel=1e-5)
