@@ -92,6 +92,7 @@ class Estimator:
         self._mask = np.empty(n, bool)
         self._mom = np.empty(6, F32)
         self._mom_c = np.empty(6, F32)
+        self._mom_h = np.empty(3, F32)
         self._dev = np.empty((3, n), F32)
         self._wdev = np.empty((3, n), F32)
         self._cov = np.empty((3, 3), F32)
@@ -183,11 +184,11 @@ class Estimator:
         if int(np.count_nonzero(mask)) < self.converged_support * self.n:
             return False
         np.multiply(w, mask, out=wm)
-        mom = np.dot(b, wm, out=self._mom_c)
-        weight = float(mom[5])
+        mom = np.dot(b[3:6], wm, out=self._mom_h)  # cos, sin, ones
+        weight = float(mom[2])
         if not weight > 0.0 or weight < self.converged_weight * total:
             return False
-        heading_r = math.hypot(float(mom[3]), float(mom[4])) / weight
+        heading_r = math.hypot(float(mom[0]), float(mom[1])) / weight
         return self._heading_ok(heading_r, travel_m)
 
     def _tight(self, var_m2: float) -> bool:
