@@ -152,6 +152,15 @@ MUTATIONS = (
         (*ESTIMATE_TESTS, *FILTER_TESTS),
     ),
     Mutation(
+        "cov-still-scans-ignored",
+        "haskond/**/*.py",
+        r"a = self\.spread_factor \* math\.sqrt\("
+        r"min\(max\(still_scans, 1\), self\.still_scans_cap\)\)",
+        "a = self.spread_factor",
+        "the reported spread of a robot standing still no longer widens with its scans there",
+        (BEHAVIOUR, *ESTIMATE_TESTS),
+    ),
+    Mutation(
         "reset-gaussian-map-term-kept",
         "haskond/**/*.py",
         r"if map_var > 0\.0 or spread != 1\.0:",

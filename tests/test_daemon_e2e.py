@@ -336,8 +336,8 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         assert status2["started_from"].startswith("saved pose"), status2["started_from"]
         # its first message is the belief it starts from: the saved pose, widened a little
         cov = first["cov"]
-        # local, not uniform over 10 x 10 m (about 16 m² of particle spread plus the map
-        # term): the map term alone is 2 x cov_map_factor x spacing² = 2 x 0.6 x 1.2² = 1.7 m²
+        # local, not uniform over 10 x 10 m (about 16 m² of particle spread, reported x 3,
+        # plus the map term 2 x cov_map_factor x spacing² = 2 x 0.10 x 1.2² = 0.29 m²)
         assert cov[0] + cov[4] < 4.0, cov
         assert math.hypot(first["x"] - saved["x"], first["y"] - saved["y"]) < 0.5
         h.sub.wait_for(  # the robot drove on meanwhile; WiFi pulls the estimate along

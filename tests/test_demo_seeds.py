@@ -5,10 +5,10 @@ a regenerated golden cannot hide a filter that is right on seed 0 only. The figu
 from ``scripts/demo-seeds --seeds 0-15`` (``bench/demo_seeds.py``; docs/demo-seeds.md has
 the table). Each seed replays in about 0.25 s.
 
-What ``converged`` promises (docs/filter.md, FilterOptions): at least 90 % of the weight
-and 90 % of the particles in the cluster, the reported 95 % ellipse inside a circle of
-``converged_radius_m`` (3 x the median landmark spacing: 3.6 m on this 1.2 m grid) and, once
-the robot has moved, a concentrated heading. A 95 % promise allows an error over the radius
+What ``converged`` promises (docs/filter.md, FilterOptions): the reported 95 % ellipse
+inside a circle of ``converged_radius_m`` (4 x the median landmark spacing: 4.8 m on this
+1.2 m grid), at least 90 % of the weight and 90 % of the particles within it and, once the
+robot has moved, a concentrated heading. A 95 % promise allows an error over the radius
 now and then, but a flagged record more than the radius off on this small, well-covered map
 is a confidently wrong filter (none measured over 16 seeds since the particle-support rule;
 before it, seeds 10 and 13 were flagged 6.2 and 6.4 m off), so the tests allow none.
@@ -51,10 +51,10 @@ SEEDS = range(16)
 ALL_MEAN_BOUND_M = 0.75  # all poses; measured 0.247-0.579 (seed 13: a wrong mode to ~15 s)
 SETTLED_MAX_BOUND_M = 1.0  # from pose 30 on; measured <= 0.66 m on every seed
 SETTLED_MEAN_BOUND_M = 0.40  # from pose 30 on; measured 0.21-0.27 m
-FIRST_CONVERGED_BY_S = 20.0  # measured 2.5-8.4 s after the start
-FLAGGED_MIN_FRACTION = 0.7  # of all records; measured 101-113 of 117 (0.86-0.97)
+FIRST_CONVERGED_BY_S = 20.0  # measured 0.5-2.5 s after the start
+FLAGGED_MIN_FRACTION = 0.7  # of all records; measured 104-114 of 117 (0.89-0.97)
 GROSS_FACTOR = 1.0  # a flagged error over the promised radius: confidently wrong (docstring)
-FLAGGED_P95_BOUND_M = 1.0  # pooled p95 of flagged errors; measured 0.52 m (radius 3.6 m)
+FLAGGED_P95_BOUND_M = 1.0  # pooled p95 of flagged errors; measured 0.60 m (radius 4.8 m)
 
 
 @functools.cache

@@ -710,8 +710,9 @@ def test_converged_flag(paper: bool) -> None:
 @pytest.mark.parametrize("sd_m", [0.3, 2.0])
 def test_a_reported_pose_handed_back_is_not_widened_by_the_map_term(sd_m: float) -> None:
     # Map swaps, restarts and initial poses re-draw the particles from a pose covariance as
-    # estimate() reports it (particles + cov_map_factor x spacing^2): the map term must not
-    # be counted twice, or every hand-over would widen the belief by 2 x 0.6 x spacing^2.
+    # estimate() reports it (particles x cov_spread_factor + cov_map_factor x spacing^2):
+    # neither term may be counted twice, or every hand-over would widen the belief (x 3 and
+    # by the map term).
     pf = ParticleFilter(world_map(), 4000, seed=5)
     cov = np.diag([sd_m**2, sd_m**2, 0.01]) + np.diag([1, 1, 0]) * pf.estimator.map_var_m2
     pf.reset_gaussian(5.0, 5.0, 0.3, cov)
