@@ -10,12 +10,15 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from haskond import __version__
 
 if TYPE_CHECKING:
     from haskond.core import ErrorSummary, PoseRecord
+    from haskond.events import MapSwap
+    from haskond.radiomap import RadioMap
     from haskond.sessionlog import ReadStats
 
 
@@ -139,6 +142,15 @@ def _add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     r.add_argument("log", metavar="LOG", help="session log (docs/session-log.md)")
     r.add_argument("--map", required=True, metavar="MAP", help="radio map JSON file")
     r.add_argument(
+        "--swap-map",
+        action="append",
+        default=[],
+        metavar="MAP",
+        help="a radio map the log's map swaps may name (by content hash; repeatable). A "
+        "swap whose map is neither one of these, --map, nor the file it was loaded from is "
+        "counted as unresolved and the current map kept",
+    )
+    r.add_argument(
         "--particles", type=_positive_int, default=1000, metavar="N", help="default 1000"
     )
     r.add_argument("--seed", type=int, default=0, metavar="S", help="filter seed (default 0)")
@@ -186,6 +198,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     records: list[PoseRecord] = []
     try:
         radio_map = RadioMap.load(args.map)
+        maps = {radio_map.content_hash(): radio_map}
+        for path in args.swap_map:
+            m = RadioMap.load(path)
+            maps[m.content_hash()] = m
         with contextlib.ExitStack() as stack:
             log_file = stack.enter_context(open(args.log, encoding="utf-8"))
             session = read_session(log_file)
@@ -200,6 +216,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 lag_compensation=args.lag_compensation,
                 skip_stale=args.skip_stale,
+                map_resolver=lambda swap: _swap_map(swap, maps),
             )
             events = pace(session, args.speed, sleep=time.sleep, clock=time.monotonic)
             for rec in localizer.run(events):
@@ -215,6 +232,26 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     summary = summarize_errors(records)
     print(_replay_summary(summary, localizer.stats, session.stats, elapsed_s), file=dest)
     return 0
+
+
+def _swap_map(swap: MapSwap, maps: dict[str, RadioMap]) -> RadioMap | None:
+    """The map a recorded swap names: one given (by content hash), else the file it was
+    loaded from if it still has that content; None when neither."""
+    from haskond.errors import RadioMapError
+    from haskond.radiomap import RadioMap
+
+    if swap.map_hash in maps:
+        return maps[swap.map_hash]
+    path = Path(swap.source)
+    if swap.source and path.suffix == ".json" and path.is_file():
+        try:
+            m = RadioMap.load(path)
+        except (RadioMapError, OSError, UnicodeDecodeError):
+            return None
+        if m.content_hash() == swap.map_hash:
+            maps[swap.map_hash] = m
+            return m
+    return None
 
 
 def _replay_summary(
@@ -265,6 +302,11 @@ def _replay_summary(
         f"readings skipped, {core['late_scans']} late; largest lag "
         f"{core['scan_lag_ms_max']} ms"
     )
+    if core["pose_resets"] or core["map_swaps"] or core["map_swaps_unresolved"]:
+        lines.append(
+            f"  resets: {core['pose_resets']} poses set, {core['map_swaps']} map swaps, "
+            f"{core['map_swaps_unresolved']} map swaps unresolved (map not given: --swap-map)"
+        )
     lines.append(
         f"  filter: {flt['resamples']} resamples, {flt['injected']} particles injected, "
         f"{flt['unknown_bssids']} unknown BSSIDs; log: {read_stats.records} records, "

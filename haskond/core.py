@@ -30,7 +30,7 @@ import json
 import logging
 import math
 from collections import deque
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -38,7 +38,7 @@ import numpy as np
 
 from haskond.dsk import FrameParser
 from haskond.errors import ScanError
-from haskond.events import DskBytes, Event, IwText, Truth
+from haskond.events import DskBytes, Event, IwText, MapSwap, PoseReset, Truth
 from haskond.filter import ParticleFilter
 from haskond.odometry import DiffDrive, RobotGeometry, compose
 from haskond.pose import Pose
@@ -134,6 +134,9 @@ class CoreStats:
     history_merges: int = 0  # history entries merged into an older one (age or capacity)
     records: int = 0  # pose records returned
     records_with_truth: int = 0
+    pose_resets: int = 0  # PoseReset events applied (initial poses, restarts)
+    map_swaps: int = 0  # MapSwap events whose map was found and swapped in
+    map_swaps_unresolved: int = 0  # MapSwap events whose map was not available: map kept
 
     def as_dict(self) -> dict[str, Any]:
         """The counters as a plain dict (``scan_errors`` copied)."""
@@ -163,6 +166,9 @@ class Localizer:
             way only when skipped.
         history_s, history_len: the odometry history (s behind the newest increment, most
             entries; fixed memory).
+        map_resolver: gives the radio map a :class:`MapSwap` event names (by its
+            ``map_hash``), or None when it is not available (the swap is counted as
+            unresolved and the current map kept). None: every swap is unresolved.
 
     :meth:`handle` never raises on input data: bad bytes, failed scans, stale readings and
     unknown APs are counted (:attr:`stats`) and logged.
@@ -185,6 +191,7 @@ class Localizer:
         skip_stale: bool = True,
         history_s: float = HISTORY_S,
         history_len: int = HISTORY_LEN,
+        map_resolver: Callable[[MapSwap], RadioMap | None] | None = None,
     ) -> None:
         if publish not in ("scan", "predict"):
             raise ValueError(f"publish must be 'scan' or 'predict', got {publish!r}")
@@ -218,6 +225,7 @@ class Localizer:
         self._last_scan_t: float | None = None  # end time of the last applied scan
         self._last_rss: dict[str, float] | None = None  # readings of the last parsed scan
         self._last_estimate: Pose | None = None  # at the filter's time, of the last record
+        self._map_resolver = map_resolver
 
     # -- state ------------------------------------------------------------------------------
 
@@ -284,6 +292,13 @@ class Localizer:
         self._last_estimate = None
         self.filter.reset_gaussian(est.x, est.y, est.theta, cov)
 
+    def swap_map(self, radio_map: RadioMap, t_s: float) -> list[PoseRecord]:
+        """:meth:`set_map`, then the new filter's estimate as a record at ``t_s`` (what a
+        :class:`MapSwap` event does once its map is found)."""
+        self.core_stats.map_swaps += 1
+        self.set_map(radio_map)
+        return [self.record_now(t_s)]
+
     def record_now(self, t_s: float) -> PoseRecord:
         """A record of the filter's estimate now (after a reset), carried forward by the
         pending odometry like every record; it counts as a record."""
@@ -314,6 +329,22 @@ class Localizer:
             st.truth_events += 1
             self._truth = event
             return []
+        if isinstance(event, PoseReset):
+            st.pose_resets += 1
+            self.set_pose(event.x, event.y, event.theta, np.reshape(event.cov, (3, 3)))
+            return [self.record_now(event.t_s)]
+        if isinstance(event, MapSwap):
+            radio_map = None if self._map_resolver is None else self._map_resolver(event)
+            if radio_map is None:
+                st.map_swaps_unresolved += 1
+                log.warning(
+                    "map swap at t=%.3f to map %s (%s): map not available, kept the current one",
+                    event.t_s,
+                    event.map_hash,
+                    event.source or "no source",
+                )
+                return []
+            return self.swap_map(radio_map, event.t_s)
         raise TypeError(f"not an event: {type(event).__name__}")
 
     def run(self, events: Iterable[Event]) -> Iterator[PoseRecord]:

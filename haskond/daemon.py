@@ -20,8 +20,6 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import datetime
-import hashlib
-import json
 import logging
 import math
 import os
@@ -39,8 +37,8 @@ from haskond import __version__
 from haskond.config import Config, changed_keys, parse_config
 from haskond.configspec import redact_uri
 from haskond.core import Localizer, PoseRecord
-from haskond.errors import ConfigError, HaskondError, RadioMapError, ScanError
-from haskond.events import DskBytes, Event
+from haskond.errors import ConfigError, HaskondError, RadioMapError, ScanError, SessionLogError
+from haskond.events import DskBytes, Event, MapSwap, PoseReset
 from haskond.messages import (
     Health,
     InitialPose,
@@ -100,12 +98,6 @@ def map_source(cfg: Config) -> str:
     if cfg.map.file:
         return cfg.map.file
     return f"{redact_uri(cfg.map.mongo_uri)} {cfg.map.mongo_db}"
-
-
-def map_hash(radio_map: RadioMap) -> str:
-    """16 hex digits identifying a map's content (the persisted pose is only valid on it)."""
-    text = json.dumps(radio_map.to_dict(), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def limit_arenas(n: int = 2) -> bool:
@@ -267,6 +259,7 @@ class DaemonStats:
     reload_requests: int = 0
     persisted: int = 0
     persist_failures: int = 0
+    unrecorded_events: int = 0  # events the session log format could not hold
     scan_thread_errors: int = 0
     particles_published: int = 0
     watchdog_pings: int = 0
@@ -570,7 +563,7 @@ class Daemon:
         limit_arenas()
         self.offset_s = self._wall() - self._clock()
         radio_map = load_map(cfg)  # errors end the start-up: nothing to localise against
-        self.map_hash = map_hash(radio_map)
+        self.map_hash = radio_map.content_hash()
         self.map_size = (radio_map.n_landmarks, radio_map.n_aps)
         log.info(
             "radio map %s: %d landmarks, %d APs, hash %s",
@@ -590,7 +583,7 @@ class Daemon:
             lag_compensation=cfg.filter.lag_compensation,
             skip_stale=cfg.filter.skip_stale,
         )
-        self._restore_pose()
+        restart = self._restart_belief()
         release_memory()
         if cfg.record.file:
             self.recorder = RotatingRecorder(
@@ -603,6 +596,8 @@ class Daemon:
                     self._wall(), datetime.UTC
                 ).isoformat(timespec="seconds"),
             )
+        if restart is not None:  # after the recorder: the restart is the log's first record
+            self._apply_reset(restart)
         self._start_mqtt()
         self.reader = SerialReader(
             cfg.serial.port,
@@ -636,8 +631,9 @@ class Daemon:
             "started_from": self.started_from,
         }
 
-    def _restore_pose(self) -> None:
-        assert self.localizer is not None
+    def _restart_belief(self) -> PoseReset | None:
+        """Where a restart starts: the saved pose as a reset to apply (None: global
+        localisation); sets ``started_from``."""
         saved = read_saved(Path(self.cfg.state.dir) / STATE_FILE)
         initial, why = restart_belief(
             saved,
@@ -649,10 +645,8 @@ class Daemon:
         if initial is None:
             log.info("starting with global localisation (%s)", why)
             self.started_from = f"global ({why})"
-            return
-        self.localizer.set_pose(initial.x, initial.y, initial.theta, initial.cov)
+            return None
         self.started_from = f"saved pose ({why})"
-        self._rebase()  # the first pose message: where the restart starts (sent on connect)
         log.info(
             "starting around the saved pose (%.2f, %.2f, %.2f) (%s)",
             initial.x,
@@ -660,6 +654,8 @@ class Daemon:
             initial.theta,
             why,
         )
+        cov = tuple(float(c) for c in initial.cov)
+        return PoseReset(self._reset_time(), initial.x, initial.y, initial.theta, cov, "saved")
 
     def _start_mqtt(self) -> None:
         mq = self.cfg.mqtt
@@ -736,14 +732,7 @@ class Daemon:
         if isinstance(item, _InitialPoseMsg):
             self._apply_initial_pose(item.payload)
             return
-        event: Event = item
-        if self.recorder is not None:
-            try:
-                event = self.recorder.write(event)
-            except OSError as err:
-                log.error("recording stopped: %s", err)
-                self.recorder.close()
-                self.recorder = None
+        event: Event = self._log_event(item)
         self.stats.events += 1
         records = loc.handle(event)
         if isinstance(event, DskBytes):
@@ -825,21 +814,44 @@ class Daemon:
             self.stats.initialposes_rejected += 1
             log.warning("initial pose rejected: %s", err)
             return
-        loc.set_pose(p.x, p.y, p.theta, p.cov)
         self.stats.initialposes += 1
         self._ever_converged = False
         self._localization = "global"
         log.warning("initial pose set: (%.2f, %.2f, %.2f)", p.x, p.y, p.theta)
-        self._rebase()
+        cov = tuple(float(c) for c in p.cov)
+        self._apply_reset(PoseReset(self._reset_time(), p.x, p.y, p.theta, cov, "initialpose"))
 
-    def _rebase(self) -> None:
-        """After a reset of the filter: its estimate becomes the base of odometry poses
-        (the old one must not be extrapolated) and is published at once."""
+    def _reset_time(self) -> float:
+        """The time a reset of the belief is taken to hold at: the latest odometry."""
+        return self._last_odom_t if self._last_odom_t is not None else self._clock()
+
+    def _log_event(self, event: Event) -> Event:
+        """Write ``event`` to the session log when recording; returns it as written (its
+        time raised if the log would go backwards). A write error stops the recording."""
+        if self.recorder is not None:
+            try:
+                event = self.recorder.write(event)
+            except OSError as err:
+                log.error("recording stopped: %s", err)
+                self.recorder.close()
+                self.recorder = None
+            except SessionLogError as err:  # an event the log format cannot hold: skipped
+                self.stats.unrecorded_events += 1
+                log.error("event not recorded: %s", err)
+        return event
+
+    def _apply_reset(self, event: PoseReset) -> None:
+        """A new belief around a pose, logged as an event so a replay applies it too."""
         loc = self.localizer
         assert loc is not None
-        t_s = self._last_odom_t if self._last_odom_t is not None else self._clock()
+        self._rebase(loc.handle(self._log_event(event)))
+
+    def _rebase(self, records: list[PoseRecord]) -> None:
+        """After a reset of the filter: its estimate becomes the base of odometry poses
+        (the old one must not be extrapolated) and is published at once."""
         self._last_filter_pub_t = -math.inf
-        self._on_record(loc.record_now(t_s))
+        for rec in records:
+            self._on_record(rec)
 
     # -- housekeeping -----------------------------------------------------------------------
 
@@ -1047,18 +1059,19 @@ class Daemon:
         if self.map_state != "ok":
             log.warning("map reload works again")
         self.map_state = "ok"
-        new_hash = map_hash(radio_map)
+        new_hash = radio_map.content_hash()
         if new_hash == self.map_hash:
             log.info("map unchanged (hash %s)", new_hash)
             return
-        loc.set_map(radio_map)
+        swap = self._log_event(MapSwap(self._reset_time(), new_hash, map_source(self.cfg)))
+        records = loc.swap_map(radio_map, swap.t_s)
         self.map_size = (radio_map.n_landmarks, radio_map.n_aps)
         del radio_map
         release_memory()
         self.map_hash = new_hash
         self.stats.map_reloads += 1
         self._last_converged = None  # a pose on the old map must not be saved as on the new
-        self._rebase()
+        self._rebase(records)
         log.warning(
             "radio map reloaded: %d landmarks, %d APs, hash %s, pose kept",
             *self.map_size,

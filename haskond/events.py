@@ -1,5 +1,9 @@
 """Timestamped input events: what the live readers produce and a session log replays.
 
+Besides the inputs (DSK bytes, iw runs, truth), the daemon's own resets of the belief (an
+initial pose, a restart from the saved pose, a map swap) are events too, so a replay of a
+recorded session applies them at the same point of the stream.
+
 [P] pure. ``t_s`` is monotonic seconds stamped by the source (``time.monotonic()`` live,
 the recorded value in replay); the core never reads a clock itself.
 """
@@ -45,4 +49,29 @@ class Truth:
     theta: float
 
 
-Event = DskBytes | IwText | Truth
+@dataclass(frozen=True, slots=True)
+class PoseReset:
+    """The belief re-drawn around a pose (an initial pose, a restart from the saved pose):
+    ``cov`` the 3 x 3 pose covariance row-major (9 floats: m², m·rad, rad²) as
+    :meth:`haskond.filter.ParticleFilter.reset_gaussian` takes it; ``reason`` free text."""
+
+    t_s: float
+    x: float
+    y: float
+    theta: float
+    cov: tuple[float, ...]
+    reason: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class MapSwap:
+    """The radio map replaced, the pose kept: ``map_hash`` is the new map's
+    :meth:`haskond.radiomap.RadioMap.content_hash`, ``source`` where it came from (a file
+    path, or a MongoDB URI without its password)."""
+
+    t_s: float
+    map_hash: str
+    source: str = ""
+
+
+Event = DskBytes | IwText | Truth | PoseReset | MapSwap

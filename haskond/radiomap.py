@@ -18,6 +18,7 @@ few candidates only, so the answer equals brute force exactly (ties aside) at a 
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import math
@@ -265,6 +266,12 @@ class RadioMap:
 
     def __repr__(self) -> str:
         return f"RadioMap({self.n_landmarks} landmarks, {self.n_aps} APs, bounds={self._bounds})"
+
+    def content_hash(self) -> str:
+        """16 hex digits identifying the map's content (sha256 of its canonical JSON): a
+        persisted pose and a recorded map swap name the map by it."""
+        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON document of ``docs/radio-map.md`` (NaN written as null)."""

@@ -9,6 +9,8 @@ Line 1 is the header, every further line one record::
     {"t":12.5,"src":"dsk","data":"$ENC,1,20,0,0*7B\\r\\n"}
     {"t":12.6,"src":"iw","rc":0,"text":"BSS ...","stderr":"","iface":"wlan0","t_start":10.1}
     {"t":12.6,"src":"truth","x":0.0,"y":0.0,"theta":0.0}
+    {"t":13.0,"src":"pose","x":1.0,"y":2.0,"theta":0.5,"cov":[0.25,0,0,0,0.25,0,0,0,0.1],...}
+    {"t":14.0,"src":"map","map_hash":"0123456789abcdef","source":"/var/lib/haskond/map.json"}
 
 ``data`` is the raw bytes decoded as latin-1 (one character per byte, so any byte string
 round-trips; JSON escapes the non-printable ones).
@@ -24,7 +26,7 @@ from dataclasses import dataclass, field
 from typing import IO, Any
 
 from haskond.errors import ConfigError, SessionLogError
-from haskond.events import DskBytes, Event, IwText, Truth
+from haskond.events import DskBytes, Event, IwText, MapSwap, PoseReset, Truth
 from haskond.odometry import RobotGeometry
 
 log = logging.getLogger(__name__)
@@ -138,6 +140,20 @@ def encode_event(event: Event) -> str:
             "y": _finite("y", event.y),
             "theta": _finite("theta", event.theta),
         }
+    elif isinstance(event, PoseReset):
+        if len(event.cov) != 9:
+            raise SessionLogError("pose record: 'cov' must have 9 values")
+        obj = {
+            "t": t,
+            "src": "pose",
+            "x": _finite("x", event.x),
+            "y": _finite("y", event.y),
+            "theta": _finite("theta", event.theta),
+            "cov": [_finite("cov", c) for c in event.cov],
+            "reason": event.reason,
+        }
+    elif isinstance(event, MapSwap):
+        obj = {"t": t, "src": "map", "map_hash": event.map_hash, "source": event.source}
     else:
         raise SessionLogError(f"cannot log {type(event).__name__}")
     return _dumps(obj)
@@ -191,6 +207,20 @@ def decode_line(line: str | bytes) -> Event:
             _finite("y", obj.get("y")),
             _finite("theta", obj.get("theta")),
         )
+    if src == "pose":
+        cov = obj.get("cov")
+        if not isinstance(cov, list) or len(cov) != 9:
+            raise SessionLogError("pose record: 'cov' must be a list of 9 numbers")
+        return PoseReset(
+            t,
+            _finite("x", obj.get("x")),
+            _finite("y", obj.get("y")),
+            _finite("theta", obj.get("theta")),
+            tuple(_finite("cov", c) for c in cov),
+            _str(obj, "reason", ""),
+        )
+    if src == "map":
+        return MapSwap(t, _str(obj, "map_hash"), _str(obj, "source", ""))
     raise UnknownSourceError(f"unknown record source {src!r}")
 
 
@@ -310,7 +340,7 @@ class SessionWriter:
         return event
 
 
-_SRC = {DskBytes: "dsk", IwText: "iw", Truth: "truth"}
+_SRC = {DskBytes: "dsk", IwText: "iw", Truth: "truth", PoseReset: "pose", MapSwap: "map"}
 
 
 def _with_t(event: Event, t_s: float) -> Event:
@@ -318,6 +348,10 @@ def _with_t(event: Event, t_s: float) -> Event:
         return DskBytes(t_s, event.data)
     if isinstance(event, IwText):
         return IwText(t_s, event.rc, event.text, event.stderr, event.iface, event.t_start_s)
+    if isinstance(event, PoseReset):
+        return PoseReset(t_s, event.x, event.y, event.theta, event.cov, event.reason)
+    if isinstance(event, MapSwap):
+        return MapSwap(t_s, event.map_hash, event.source)
     return Truth(t_s, event.x, event.y, event.theta)
 
 

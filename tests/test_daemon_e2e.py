@@ -159,8 +159,12 @@ class Harness:
         self.dsk.stop()
 
 
-def replay_records(record: Path, radio_map: RadioMap) -> dict[float, dict[str, Any]]:
-    """The recorded log through a fresh core with the options in its header: stamp -> pose."""
+def replay_records(
+    record: Path, radio_map: RadioMap, *swap_maps: RadioMap
+) -> dict[float, dict[str, Any]]:
+    """The recorded log through a fresh core with the options in its header (its map swaps
+    resolved from ``swap_maps`` by content hash): stamp -> pose."""
+    maps = {m.content_hash(): m for m in swap_maps}
     with record.open(encoding="utf-8") as f:
         session = read_session(f)
         meta = session.header.meta
@@ -174,9 +178,25 @@ def replay_records(record: Path, radio_map: RadioMap) -> dict[float, dict[str, A
             publish=meta["publish"],
             lag_compensation=meta["lag_compensation"],
             skip_stale=meta["skip_stale"],
+            map_resolver=lambda swap: maps.get(swap.map_hash),
         )
         offset = meta["wall_minus_monotonic_s"]
         return {r.t_s + offset: r.pose.to_dict() for r in loc.run(session)}
+
+
+POSE_FIELDS = ("x", "y", "theta", "cov", "converged", "ess", "n_particles")
+
+
+def pose_fields(message: dict[str, Any]) -> dict[str, Any]:
+    return {k: message[k] for k in POSE_FIELDS}
+
+
+def assert_replays(published: list[dict[str, Any]], replayed: dict[float, dict[str, Any]]) -> None:
+    """Every published pose message is the replay's pose at its stamp, bit for bit."""
+    for m in published:
+        r = replayed.get(m["stamp"])
+        assert r is not None, f"pose seq {m['seq']} (stamp {m['stamp']}) not in the replay"
+        assert pose_fields(m) == {k: r[k] for k in POSE_FIELDS}, f"pose seq {m['seq']} differs"
 
 
 def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  # noqa: F811
@@ -265,7 +285,8 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         changed = RadioMap.from_dict(doc)
         rss = np.array(changed.rss)
         rss[:, 0] += 0.5  # one AP re-surveyed half a dB stronger
-        RadioMap(changed.positions, list(changed.bssids), rss, changed.std).save(h.map_path)
+        changed = RadioMap(changed.positions, list(changed.bssids), rss, changed.std)
+        changed.save(h.map_path)
         stamp_swap = time.time()
         n_status, n_pose = len(h.statuses()), len(h.poses())
         proc.send_signal(signal.SIGHUP)
@@ -293,6 +314,14 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
             lambda: [m for m in h.poses()[k:] if m["converged"] and m["stamp"] > after["stamp"]],
             "converged on the new map",
         )
+        h.sub.wait_for(  # a scan applied on the new map (the replay check below needs one)
+            lambda: [
+                m
+                for m in h.poses()[k:]
+                if m["source"] == "filter" and m["matched_aps"] > 0 and m["stamp"] > after["stamp"]
+            ],
+            "a scan pose on the new map",
+        )
 
         # the pose is persisted on the new map
         state_file = tmp_path / "state" / "pose.json"
@@ -314,23 +343,22 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         assert last["reason"] == "stopped"
         jsonschema.validate(last, status_schema)
 
-        # the recorded log replays to the published poses, bit for bit (before the swap)
-        published = [
-            m for m in h.poses() if m["stamp"] < stamp_swap - 1.0 and m["source"] == "filter"
-        ]
-        sources = [(m["source"], round(m["stamp"] - stamp_swap, 1)) for m in h.poses()]
-        assert len(published) >= 5, sources
+        # the recorded log replays to every published filter pose, bit for bit: the map
+        # swap is a record of the log, applied at the same point when its map is given
+        published = [m for m in h.poses() if m["source"] == "filter"]
+        assert any(m["stamp"] > stamp_swap and m["matched_aps"] > 0 for m in published)
         assert any(m["source"] == "odometry" for m in h.poses())
-        replayed = replay_records(record, world_map())
-        for m in published:
-            r = replayed[m["stamp"]]
-            got = {k: m[k] for k in ("x", "y", "theta", "cov", "converged", "ess", "n_particles")}
-            assert got == {k: r[k] for k in got}, f"pose seq {m['seq']} differs from the replay"
+        assert_replays(published, replay_records(record, world_map(), changed))
+        # without the swapped-in map the replay keeps the old one: it matches up to the swap
+        partial = replay_records(record, world_map())
+        assert_replays([m for m in published if m["stamp"] < stamp_swap - 1.0], partial)
+        assert any(partial.get(m["stamp"]) != pose_fields(m) for m in published)
 
         # a restarted daemon starts around the persisted pose
         saved = json.loads((tmp_path / "state" / "pose.json").read_text())
         n_pose, n_status = len(h.poses()), len(h.statuses())
-        proc2 = h.start_daemon(notify)
+        record2 = tmp_path / "run2.jsonl"
+        proc2 = h.start_daemon(notify, "--record", str(record2))
         first = h.sub.wait_for(lambda: h.poses()[n_pose:], "a pose from the restarted daemon")[0]
         status2 = h.wait_status(lambda s: True, "status of the restarted daemon", n_status)
         assert status2["started_from"].startswith("saved pose"), status2["started_from"]
@@ -350,6 +378,10 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         )
         proc2.send_signal(signal.SIGTERM)
         assert proc2.wait(timeout=10) == 0
+        # its log starts with the restart's pose reset: the replay matches from the first pose
+        published2 = [m for m in h.poses()[n_pose:] if m["source"] == "filter"]
+        assert published2[0] == first and len(published2) >= 2
+        assert_replays(published2, replay_records(record2, changed))
     finally:
         h.close()
         notify.close()

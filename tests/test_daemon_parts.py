@@ -21,7 +21,6 @@ from haskond.daemon import (
     Daemon,
     RotatingRecorder,
     _MapLoader,
-    map_hash,
     read_saved,
     write_atomic,
 )
@@ -130,8 +129,8 @@ def test_restart_belief_decisions() -> None:
 
 def test_map_hash_follows_content() -> None:
     a, b = world_map(), world_map()
-    assert map_hash(a) == map_hash(b)
-    assert map_hash(a) != map_hash(world_map(seed=1))
+    assert a.content_hash() == b.content_hash()
+    assert a.content_hash() != world_map(seed=1).content_hash()
 
 
 def test_map_loader_runs_one_load_at_a_time_off_the_caller() -> None:

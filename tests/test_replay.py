@@ -570,3 +570,85 @@ def test_localizer_run_equals_handle_loop(short_log: Path, paper_map: RadioMap) 
     by_handle = [r.to_json() for ev in events for r in b.handle(ev)]
     assert by_run == by_handle and by_run
     assert a.stats == b.stats
+
+
+# -- the daemon's resets as records: pose resets and map swaps replay like the live run -------
+
+
+def _with_resets(tmp_path: Path) -> tuple[Path, Path, list[Event]]:
+    """The demo session with a pose reset after the 30th scan and a swap to a changed map
+    (one AP half a dB stronger) after the 60th, as `haskond run` records them."""
+    from haskond.events import MapSwap, PoseReset
+    from haskond.sessionlog import SessionWriter
+
+    base = RadioMap.load(MAPS / "paper_synthetic.json")
+    rss = np.array(base.rss)
+    rss[:, 0] += 0.5
+    changed = RadioMap(base.positions, list(base.bssids), rss, base.std)
+    changed_path = tmp_path / "changed.json"
+    changed.save(changed_path)
+    with (SESSIONS / "demo.jsonl").open(encoding="utf-8") as f:
+        session = read_session(f)
+        header, events = session.header, list(session)
+    out: list[Event] = []
+    scans = 0
+    for ev in events:
+        out.append(ev)
+        if isinstance(ev, IwText):
+            scans += 1
+            if scans == 30:
+                cov = (0.04, 0.0, 0.0, 0.0, 0.04, 0.0, 0.0, 0.0, 0.01)
+                out.append(PoseReset(ev.t_s, 5.0, 5.0, 0.0, cov, "initialpose"))
+            elif scans == 60:
+                out.append(MapSwap(ev.t_s, changed.content_hash(), str(changed_path)))
+    log = tmp_path / "resets.jsonl"
+    with log.open("w", encoding="utf-8") as f:
+        writer = SessionWriter(f, header.robot, header.created, dict(header.meta))
+        for ev in out:
+            writer.write(ev)
+    return log, changed_path, out
+
+
+def test_pose_resets_and_map_swaps_in_a_log_replay_at_their_place(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from haskond.events import MapSwap, PoseReset
+
+    log, changed_path, events = _with_resets(tmp_path)
+    base = RadioMap.load(MAPS / "paper_synthetic.json")
+    changed = RadioMap.load(changed_path)
+    # what the daemon does at these points, called directly on a core
+    live = Localizer(base, DEFAULT_GEOMETRY, n_particles=1000, seed=0)
+    expected: list[dict[str, Any]] = []
+    reset_pose: dict[str, Any] = {}
+    for ev in events:
+        if isinstance(ev, PoseReset):
+            live.set_pose(ev.x, ev.y, ev.theta, np.reshape(ev.cov, (3, 3)))
+            recs = [live.record_now(ev.t_s)]
+            reset_pose = json.loads(recs[0].to_json())
+        elif isinstance(ev, MapSwap):
+            live.set_map(changed)
+            recs = [live.record_now(ev.t_s)]
+        else:
+            recs = live.handle(ev)
+        expected += [json.loads(r.to_json()) for r in recs]
+    assert math.hypot(reset_pose["x"] - 5.0, reset_pose["y"] - 5.0) < 0.1  # the reset took
+
+    argv = ["replay", str(log), "--map", str(MAPS / "paper_synthetic.json"), "--out", "-"]
+    # the swap's map found at its recorded source: the replay is the live run, bit for bit
+    code, out, err = _run(argv, capsys)
+    assert code == 0
+    assert [json.loads(line) for line in out.splitlines()] == expected
+    assert "resets: 1 poses set, 1 map swaps, 0 map swaps unresolved" in err
+    # the source gone: given by --swap-map (matched by content hash), the same poses
+    moved = tmp_path / "elsewhere.json"
+    changed_path.rename(moved)
+    code, out2, err = _run([*argv, "--swap-map", str(moved)], capsys)
+    assert code == 0 and out2 == out
+    # not given at all: counted, the current map kept; the poses before it still match
+    code, out3, err = _run(argv, capsys)
+    assert code == 0 and "0 map swaps, 1 map swaps unresolved" in err
+    got = [json.loads(line) for line in out3.splitlines()]
+    swap_at = next(e.t_s for e in events if isinstance(e, MapSwap))
+    before = [r for r in expected if r["t"] < swap_at]
+    assert got[: len(before)] == before and got != expected

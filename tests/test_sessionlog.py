@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from haskond.dsk import FrameParser
 from haskond.errors import SessionLogError
-from haskond.events import DskBytes, IwText, Truth
+from haskond.events import DskBytes, IwText, MapSwap, PoseReset, Truth
 from haskond.odometry import DEFAULT_GEOMETRY, RobotGeometry
 from haskond.sessionlog import (
     FORMAT,
@@ -36,6 +36,16 @@ events_st = st.one_of(
     st.builds(DskBytes, times, st.binary(max_size=300)),
     st.builds(IwText, times, st.integers(-200, 255), st.text(), st.text(), st.text(max_size=16)),
     st.builds(Truth, times, finite, finite, finite),
+    st.builds(
+        PoseReset,
+        times,
+        finite,
+        finite,
+        finite,
+        st.tuples(*[finite] * 9),
+        st.text(max_size=20),
+    ),
+    st.builds(MapSwap, times, st.text(max_size=16), st.text(max_size=40)),
 )
 
 
@@ -53,7 +63,7 @@ def read_all(text: str) -> tuple:
 
 
 @given(events_st)
-def test_event_round_trip(event: DskBytes | IwText | Truth) -> None:
+def test_event_round_trip(event: DskBytes | IwText | Truth | PoseReset | MapSwap) -> None:
     line = encode_event(event)
     assert "\n" not in line and line.isascii()
     assert decode_line(line) == event
@@ -177,6 +187,10 @@ def test_unknown_source_is_skipped_and_counted() -> None:
         '{"t":"x","src":"truth","x":0,"y":0,"theta":0}',
         '{"t":1,"src":"iw","rc":"0","text":""}',
         '{"t":1,"src":"truth","x":0,"y":0}',
+        '{"t":1,"src":"pose","x":0,"y":0,"theta":0,"cov":[1,0,0,0,1,0,0,0]}',
+        '{"t":1,"src":"pose","x":0,"y":0,"theta":0,"cov":[1,0,0,0,1,0,0,0,"a"]}',
+        '{"t":1,"src":"pose","x":0,"y":0,"theta":0}',
+        '{"t":1,"src":"map","source":"m.json"}',
         "[1, 2]",
     ],
 )
