@@ -17,17 +17,29 @@ from __future__ import annotations
 
 import logging
 import ssl
+import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import paho.mqtt.client as paho
-from paho.mqtt.enums import CallbackAPIVersion
+# paho imports dnspython, when installed (pymongo brings it), only for ``connect_srv``,
+# which haskond does not use: hidden during paho's import, that is about 3 MB of RSS and
+# 30 ms of start-up less on the robot (bench/live_load.py). A later ``import dns`` (pymongo's
+# mongodb+srv URIs) works as usual; if something imported it first, nothing is hidden.
+_HIDE_DNS = "dns" not in sys.modules
+if _HIDE_DNS:
+    sys.modules["dns"] = None  # type: ignore[assignment]
+try:
+    import paho.mqtt.client as paho
+finally:
+    if _HIDE_DNS:
+        del sys.modules["dns"]
+from paho.mqtt.enums import CallbackAPIVersion  # noqa: E402
 
-from haskond.config import MqttEndpoint
-from haskond.errors import ConfigError
+from haskond.config import MqttEndpoint  # noqa: E402
+from haskond.errors import ConfigError  # noqa: E402
 
 log = logging.getLogger(__name__)
 

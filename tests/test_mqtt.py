@@ -259,3 +259,20 @@ def test_haskond_listen_prints_poses_and_availability(mosquitto: Mosquitto) -> N
     assert human[0] == "r9 is online"
     assert "x=1.50 y=2.25 m theta=0.50 rad sigma=0.14 m converged ess=500" in human[1]
     pub.stop()
+
+
+def test_paho_is_imported_without_dnspython_which_stays_importable() -> None:
+    # pymongo installs dnspython; paho would import it for connect_srv (unused here): about
+    # 3 MB of the daemon's RSS. Hidden during paho's import only, so pymongo's SRV URIs work.
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, haskond.mqtt, paho.mqtt.client as c\n"
+        "assert 'dns' not in sys.modules, 'dns imported'\n"
+        "assert c.HAVE_DNS is False\n"
+        "import dns.resolver\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "ok", out.stderr
