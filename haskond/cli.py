@@ -151,9 +151,27 @@ def _add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "counted as unresolved and the current map kept",
     )
     r.add_argument(
-        "--particles", type=_positive_int, default=1000, metavar="N", help="default 1000"
+        "--particles",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="default: the log's header for a log of `haskond run`, else 1000",
     )
-    r.add_argument("--seed", type=int, default=0, metavar="S", help="filter seed (default 0)")
+    r.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        metavar="S",
+        help="filter seed (default: the log's header for a log of `haskond run`, else 0)",
+    )
+    r.add_argument(
+        "--header-options",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="for a log `haskond run` recorded, take particles, seed, filter options, "
+        "publish, max_scan_age_ms, lag compensation and stale skipping from its header "
+        "where no flag sets them, so the replay is the live run (default on)",
+    )
     r.add_argument(
         "--out", default="-", metavar="FILE", help="pose JSON lines to FILE, '-' = stdout"
     )
@@ -172,15 +190,16 @@ def _add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     r.add_argument(
         "--lag-compensation",
         action=argparse.BooleanOptionalAction,
-        default=True,
+        default=None,
         help="apply a scan at the time its readings were taken (filter.lag_compensation; "
-        "default on)",
+        "default: the header's, else on)",
     )
     r.add_argument(
         "--skip-stale",
         action=argparse.BooleanOptionalAction,
-        default=True,
-        help="skip readings and scans already used (filter.skip_stale; default on)",
+        default=None,
+        help="skip readings and scans already used (filter.skip_stale; default: the "
+        "header's, else on)",
     )
     r.set_defaults(func=_cmd_replay)
 
@@ -209,15 +228,16 @@ def _cmd_replay(args: argparse.Namespace) -> int:
                 out = sys.stdout
             else:
                 out = stack.enter_context(open(args.out, "w", encoding="utf-8"))
-            localizer = Localizer(
-                radio_map,
-                session.header.robot,
-                n_particles=args.particles,
-                seed=args.seed,
-                lag_compensation=args.lag_compensation,
-                skip_stale=args.skip_stale,
-                map_resolver=lambda swap: _swap_map(swap, maps),
-            )
+            settings = _replay_settings(args, session.header.meta)
+            try:
+                localizer = Localizer(
+                    radio_map,
+                    session.header.robot,
+                    **settings,
+                    map_resolver=lambda swap: _swap_map(swap, maps),
+                )
+            except (TypeError, ValueError) as err:
+                raise SessionLogError(f"{args.log}: header meta: {err}") from err
             events = pace(session, args.speed, sleep=time.sleep, clock=time.monotonic)
             for rec in localizer.run(events):
                 out.write(rec.to_json() + "\n")
@@ -230,8 +250,36 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     elapsed_s = time.monotonic() - started
     dest = sys.stdout if args.summary and args.out != "-" else sys.stderr
     summary = summarize_errors(records)
-    print(_replay_summary(summary, localizer.stats, session.stats, elapsed_s), file=dest)
+    text = _replay_summary(summary, localizer.stats, session.stats, elapsed_s)
+    options = "the header's filter options" if settings["filter_options"] else "default options"
+    text += f"\n  settings: {settings['n_particles']} particles, seed {settings['seed']}, {options}"
+    print(text, file=dest)
     return 0
+
+
+RUN_WRITER = "haskond run"
+"""The header ``meta.writer`` prefix of logs the daemon recorded (with its settings)."""
+
+
+def _replay_settings(args: argparse.Namespace, meta: dict[str, Any]) -> dict[str, Any]:
+    """The Localizer's settings: a flag when given, else the header of a log `haskond run`
+    recorded (its ``meta``: particles, seed, filter options, ...), else the defaults."""
+    writer = meta.get("writer")
+    live = args.header_options and isinstance(writer, str) and writer.startswith(RUN_WRITER)
+    header = meta if live else {}
+
+    def pick(flag: Any, key: str, default: Any) -> Any:
+        return flag if flag is not None else header.get(key, default)
+
+    return {
+        "n_particles": pick(args.particles, "particles", 1000),
+        "seed": pick(args.seed, "seed", 0),
+        "filter_options": header.get("filter_options"),
+        "max_scan_age_ms": header.get("max_scan_age_ms"),
+        "publish": header.get("publish", "scan"),
+        "lag_compensation": pick(args.lag_compensation, "lag_compensation", True),
+        "skip_stale": pick(args.skip_stale, "skip_stale", True),
+    }
 
 
 def _swap_map(swap: MapSwap, maps: dict[str, RadioMap]) -> RadioMap | None:

@@ -39,7 +39,9 @@ from bench.livesim import (
     truth_at,
     world_map,
 )
+from haskond import cli
 from haskond.core import Localizer
+from haskond.events import PoseReset
 from haskond.radiomap import RadioMap
 from haskond.sessionlog import read_session
 from sensdug.protocol import NodeMessage, Position, Reading
@@ -352,7 +354,11 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         # without the swapped-in map the replay keeps the old one: it matches up to the swap
         partial = replay_records(record, world_map())
         assert_replays([m for m in published if m["stamp"] < stamp_swap - 1.0], partial)
-        assert any(partial.get(m["stamp"]) != pose_fields(m) for m in published)
+        after_swap = [m for m in published if m["stamp"] > stamp_swap]
+        replayed_after = [partial.get(m["stamp"]) for m in after_swap]
+        assert [r and {k: r[k] for k in POSE_FIELDS} for r in replayed_after] != [
+            pose_fields(m) for m in after_swap
+        ]
 
         # a restarted daemon starts around the persisted pose
         saved = json.loads((tmp_path / "state" / "pose.json").read_text())
@@ -378,10 +384,24 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         )
         proc2.send_signal(signal.SIGTERM)
         assert proc2.wait(timeout=10) == 0
-        # its log starts with the restart's pose reset: the replay matches from the first pose
+        # its log starts with the restart's pose reset (the pose published on connect, unless
+        # odometry poses replaced it while the broker was not yet connected), and the replay
+        # matches every published filter pose from there
+        with record2.open(encoding="utf-8") as f:
+            first_event = next(iter(read_session(f)))
+        assert isinstance(first_event, PoseReset) and first_event.reason == "saved"
+        assert (first_event.x, first_event.y) == (saved["x"], saved["y"])
         published2 = [m for m in h.poses()[n_pose:] if m["source"] == "filter"]
-        assert published2[0] == first and len(published2) >= 2
+        assert len(published2) >= 2
         assert_replays(published2, replay_records(record2, changed))
+        # and so does the command line, its settings taken from the log's header
+        cli_out = tmp_path / "run2.poses.jsonl"
+        argv = ["replay", str(record2), "--map", str(h.map_path), "--out", str(cli_out)]
+        assert cli.main(argv) == 0
+        with record2.open(encoding="utf-8") as f:
+            offset = read_session(f).header.meta["wall_minus_monotonic_s"]
+        lines = [json.loads(line) for line in cli_out.read_text().splitlines()]
+        assert_replays(published2, {r["t"] + offset: r for r in lines})
     finally:
         h.close()
         notify.close()

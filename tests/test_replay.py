@@ -652,3 +652,70 @@ def test_pose_resets_and_map_swaps_in_a_log_replay_at_their_place(
     swap_at = next(e.t_s for e in events if isinstance(e, MapSwap))
     before = [r for r in expected if r["t"] < swap_at]
     assert got[: len(before)] == before and got != expected
+
+
+def _log_with_meta(short_log: Path, tmp_path: Path, meta: dict[str, Any]) -> Path:
+    lines = short_log.read_text(encoding="utf-8").splitlines(keepends=True)
+    header = json.loads(lines[0])
+    header["meta"] = meta
+    path = tmp_path / "meta.jsonl"
+    path.write_text(json.dumps(header) + "\n" + "".join(lines[1:]), encoding="utf-8")
+    return path
+
+
+RUN_META = {
+    "writer": "haskond run 0.1.0",
+    "particles": 200,
+    "seed": 3,
+    "filter_options": {"cov_map_factor": 0.2},
+    "publish": "scan",
+    "lag_compensation": True,
+    "skip_stale": True,
+    "max_scan_age_ms": None,
+}
+
+
+@pytest.mark.parametrize(
+    ("meta", "extra", "want"),
+    [
+        (RUN_META, [], "200 particles, seed 3, the header's filter options"),
+        (RUN_META, ["--particles", "100", "--seed", "1"], "100 particles, seed 1, the header's"),
+        (RUN_META, ["--no-header-options"], "1000 particles, seed 0, default options"),
+        ({**RUN_META, "writer": "haskond record"}, [], "1000 particles, seed 0, default options"),
+    ],
+)
+def test_replay_takes_the_live_settings_from_a_daemon_logs_header(
+    short_log: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    meta: dict[str, Any],
+    extra: list[str],
+    want: str,
+) -> None:
+    log = _log_with_meta(short_log, tmp_path, meta)
+    argv = ["replay", str(log), "--map", str(MAPS / "paper_synthetic.json"), "--out", "-"]
+    code, out, err = _run([*argv, *extra], capsys)
+    assert code == 0 and f"settings: {want}" in err
+    n = int(want.split()[0])
+    assert {json.loads(line)["n_particles"] for line in out.splitlines()} == {n}
+    if want.endswith("the header's filter options") and "--seed" not in extra:
+        # the same as the Python API with the header's settings
+        with log.open(encoding="utf-8") as f:
+            session = read_session(f)
+            loc = Localizer(
+                RadioMap.load(MAPS / "paper_synthetic.json"),
+                session.header.robot,
+                n_particles=200,
+                seed=3,
+                filter_options={"cov_map_factor": 0.2},
+            )
+            expected = [json.loads(r.to_json()) for r in loc.run(session)]
+        assert [json.loads(line) for line in out.splitlines()] == expected
+
+
+def test_a_bad_setting_in_a_daemon_logs_header_is_a_clear_error(
+    short_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log = _log_with_meta(short_log, tmp_path, {**RUN_META, "filter_options": {"bogus": 1}})
+    code, _, err = _run(["replay", str(log), "--map", str(MAPS / "paper_synthetic.json")], capsys)
+    assert code == 1 and "header meta" in err and "bogus" in err, err
