@@ -11,10 +11,7 @@ import dataclasses
 import logging
 from typing import Any
 
-import pymongo
-import pymongo.errors
-
-from haskond.configspec import mongo_timeout_options, redact_uri
+from haskond.configspec import redact_uri
 from haskond.errors import MapStoreError
 from haskond.mapbuild import (
     DEFAULT_COLLECTION,
@@ -25,11 +22,10 @@ from haskond.mapbuild import (
     positioned_filter,
     rows_to_map,
 )
+from haskond.mongo import DEFAULT_TIMEOUT_S, reading
 from haskond.radiomap import RadioMap
 
 log = logging.getLogger(__name__)
-
-DEFAULT_TIMEOUT_S = 5.0  # server selection: long enough for a slow start, short for a typo
 
 
 def build_radio_map(
@@ -58,25 +54,11 @@ def build_radio_map(
     """
     query = MapQuery(floor=floor, map_id=map_id, since=since, min_samples=min_samples)
     where = f"{redact_uri(uri)} {db}.{collection}"
-    options = mongo_timeout_options(uri, timeout_s)
-    try:
-        client: pymongo.MongoClient[dict[str, Any]] = pymongo.MongoClient(uri, **options)
-    except (pymongo.errors.ConfigurationError, pymongo.errors.InvalidURI, ValueError) as err:
-        raise MapStoreError(f"bad MongoDB URI {redact_uri(uri)}: {err}") from err
-    try:
-        coll = client[db][collection]
+    with reading(uri, db, collection, timeout_s, MapStoreError) as coll:
         rows = list(coll.aggregate(build_pipeline(query), allowDiskUse=True))
         loose = coll.count_documents(positioned_filter(query, well_formed=False))
         strict = coll.count_documents(positioned_filter(query))
         without_pos = coll.count_documents({"pos": {"$exists": False}})
-    except pymongo.errors.ServerSelectionTimeoutError as err:
-        # pymongo appends its whole topology description: keep the first part
-        reason = str(err).split(", Topology Description")[0]
-        raise MapStoreError(f"cannot reach MongoDB at {where}: {reason}") from err
-    except pymongo.errors.PyMongoError as err:
-        raise MapStoreError(f"MongoDB query failed on {where}: {err}") from err
-    finally:
-        client.close()
     built = rows_to_map(rows, query, **map_kwargs)
     stats = dataclasses.replace(
         built.stats, messages_malformed_pos=loose - strict, messages_without_pos=without_pos

@@ -1,6 +1,7 @@
 """Readings with known positions, per access point, from KONSENS' MongoDB.
 
-[IO] thin shell over pymongo (sensdug may not use haskond's map store). The aggregation runs
+[IO] thin shell over pymongo through ``haskond.mongo.reading`` (sensdug may not use haskond's
+map store). The aggregation runs
 in MongoDB: one row per (map, floor, position, AP) with the mean RSS of the readings there.
 Like haskond's map pipeline, every ``$group`` key is a string built with ``$concat`` /
 ``$toString`` (nx-27017 does not evaluate a document ``_id``) and positions are keyed after
@@ -14,17 +15,14 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pymongo
-import pymongo.errors
 from numpy.typing import NDArray
 
-from haskond.configspec import mongo_timeout_options, redact_uri
+from haskond.mongo import DEFAULT_TIMEOUT_S, reading
 
 DEFAULT_URI = "mongodb://127.0.0.1:27017"
 DEFAULT_DB = "rfkon"
 DEFAULT_COLLECTION = "RFKON_MB_WiFi"
 RSS_MIN_DBM, RSS_MAX_DBM = -120.0, 0.0
-DEFAULT_TIMEOUT_S = 5.0
 
 
 class ApStoreError(OSError):
@@ -127,20 +125,7 @@ def load_observations(
     Raises:
         ApStoreError: MongoDB unreachable, a bad URI, or the query failed.
     """
-    options = mongo_timeout_options(uri, timeout_s)
-    where = f"{redact_uri(uri)} {db}.{collection}"
-    try:
-        client: pymongo.MongoClient[dict[str, Any]] = pymongo.MongoClient(uri, **options)
-    except (pymongo.errors.ConfigurationError, pymongo.errors.InvalidURI, ValueError) as err:
-        raise ApStoreError(f"bad MongoDB URI {redact_uri(uri)}: {err}") from err
-    try:
-        pipeline = observations_pipeline(since=since, floor=floor, map_id=map_id)
-        rows = list(client[db][collection].aggregate(pipeline, allowDiskUse=True))
-    except pymongo.errors.ServerSelectionTimeoutError as err:
-        reason = str(err).split(", Topology Description")[0]
-        raise ApStoreError(f"cannot reach MongoDB at {where}: {reason}") from err
-    except pymongo.errors.PyMongoError as err:
-        raise ApStoreError(f"MongoDB query failed on {where}: {err}") from err
-    finally:
-        client.close()
+    pipeline = observations_pipeline(since=since, floor=floor, map_id=map_id)
+    with reading(uri, db, collection, timeout_s, ApStoreError) as coll:
+        rows = list(coll.aggregate(pipeline, allowDiskUse=True))
     return group_observations(rows)

@@ -102,7 +102,7 @@ KNOWN_PURE = _words(
 )
 SENSDUG_MAY_IMPORT = _words(
     "haskond haskond.wifi haskond.config haskond.configspec haskond.scanner haskond.service "
-    "haskond.errors"
+    "haskond.errors haskond.mongo"
 )
 
 
