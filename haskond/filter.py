@@ -256,10 +256,11 @@ class ParticleFilter:
             noise=fo.noise,
         )
         self._ap_index = radio_map.ap_index()
+        spacing_m = radio_map.median_spacing_m()
         self.recovery = Recovery(
             n,
             radio_map.positions[self.model.probe_landmarks],
-            radio_map.median_spacing_m(),
+            spacing_m,
             self._rng,
             enabled=fo.recovery != "off",
             gap_lo=fo.recovery_gap_lo,
@@ -270,7 +271,6 @@ class ParticleFilter:
             gap_floor=fo.recovery_gap_floor,
             prior_scans=fo.recovery_prior_scans,
         )
-        spacing_m = radio_map.median_spacing_m()
         self.converged_radius_m = (
             fo.converged_radius_spacings * spacing_m
             if fo.converged_radius_m is None

@@ -162,6 +162,7 @@ class RadioMap:
         if b[2] - b[0] <= 0 or b[3] - b[1] <= 0:
             raise RadioMapError("the map area is empty: give bounds or a margin > 0")
         self._bounds = (float(b[0]), float(b[1]), float(b[2]), float(b[3]))
+        self._spacing_m: float | None = None  # median_spacing_m, computed once (immutable)
         self._index: NearestLandmarkIndex | None = None
 
     @staticmethod
@@ -244,8 +245,11 @@ class RadioMap:
         return self.nearest_index.query(pts[:, 0], pts[:, 1])
 
     def median_spacing_m(self) -> float:
-        """Median distance from a landmark to its nearest neighbour (area scale if L == 1)."""
-        return _median_spacing(self._positions, self._bounds)
+        """Median distance from a landmark to its nearest neighbour (area scale if L == 1).
+        O(L^2) the first time; the map is immutable, so later calls return that value."""
+        if self._spacing_m is None:
+            self._spacing_m = _median_spacing(self._positions, self._bounds)
+        return self._spacing_m
 
     # -- equality and conversion ------------------------------------------------------------
 
