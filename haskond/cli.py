@@ -257,13 +257,11 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-RUN_WRITER = "haskond run"
-"""The header ``meta.writer`` prefix of logs the daemon recorded (with its settings)."""
-
-
 def _replay_settings(args: argparse.Namespace, meta: dict[str, Any]) -> dict[str, Any]:
     """The Localizer's settings: a flag when given, else the header of a log `haskond run`
     recorded (its ``meta``: particles, seed, filter options, ...), else the defaults."""
+    from haskond.sessionlog import RUN_WRITER
+
     writer = meta.get("writer")
     live = args.header_options and isinstance(writer, str) and writer.startswith(RUN_WRITER)
     header = meta if live else {}

@@ -17,6 +17,7 @@ set flags; the loop wakes at least every :data:`TICK_S`.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import ctypes
 import datetime
@@ -61,7 +62,7 @@ from haskond.pose import Pose
 from haskond.radiomap import RadioMap
 from haskond.serialio import SerialReader
 from haskond.service import Notifier
-from haskond.sessionlog import SessionWriter
+from haskond.sessionlog import RUN_WRITER, SessionWriter
 from haskond.wifi import ScanNotPermitted, raise_for_run
 
 log = logging.getLogger(__name__)
@@ -506,7 +507,7 @@ class Daemon:
         self._next_status_line = 0.0
         self._next_watchdog = 0.0
         self._next_particles = 0.0
-        self._published_times: list[float] = []
+        self._published_times: collections.deque[float] = collections.deque()
         self._seq = 0
         self._watchdog_s = self.notifier.watchdog_period_s()
 
@@ -614,7 +615,7 @@ class Daemon:
     def _record_meta(self) -> dict[str, Any]:
         cfg = self.cfg
         return {
-            "writer": f"haskond run {__version__}",
+            "writer": f"{RUN_WRITER} {__version__}",
             "robot_id": cfg.robot.id,
             "clock": "monotonic",
             "wall_minus_monotonic_s": self.offset_s,
@@ -654,8 +655,8 @@ class Daemon:
             initial.theta,
             why,
         )
-        cov = tuple(float(c) for c in initial.cov)
-        return PoseReset(self._reset_time(), initial.x, initial.y, initial.theta, cov, "saved")
+        t_s = self._reset_time()
+        return PoseReset(t_s, initial.x, initial.y, initial.theta, initial.cov, "saved")
 
     def _start_mqtt(self) -> None:
         mq = self.cfg.mqtt
@@ -818,8 +819,7 @@ class Daemon:
         self._ever_converged = False
         self._localization = "global"
         log.warning("initial pose set: (%.2f, %.2f, %.2f)", p.x, p.y, p.theta)
-        cov = tuple(float(c) for c in p.cov)
-        self._apply_reset(PoseReset(self._reset_time(), p.x, p.y, p.theta, cov, "initialpose"))
+        self._apply_reset(PoseReset(self._reset_time(), p.x, p.y, p.theta, p.cov, "initialpose"))
 
     def _reset_time(self) -> float:
         """The time a reset of the belief is taken to hold at: the latest odometry."""
@@ -904,7 +904,7 @@ class Daemon:
         window_s = 10.0
         times = self._published_times
         while times and times[0] < now - window_s:
-            times.pop(0)
+            times.popleft()
         return round(len(times) / window_s, 2)
 
     def _status_extra(self, now: float) -> dict[str, Any]:

@@ -35,6 +35,9 @@ FORMAT = "rfkon-session"
 VERSION = 1
 """Format version written; a reader accepts exactly the versions in ``READABLE_VERSIONS``."""
 READABLE_VERSIONS = frozenset({1})
+RUN_WRITER = "haskond run"
+"""The header ``meta.writer`` prefix of the logs ``haskond run --record`` writes; their
+``meta`` also holds the daemon's settings, which ``haskond replay`` takes from it."""
 
 
 class UnknownSourceError(SessionLogError):
