@@ -22,7 +22,7 @@ import json
 import logging
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import IO, Any
 
 from haskond.errors import ConfigError, SessionLogError
@@ -330,7 +330,7 @@ class SessionWriter:
         t = _finite("t", event.t_s)
         if t < self._last_t:
             self.stats.clamped += 1
-            event = _with_t(event, self._last_t)
+            event = replace(event, t_s=self._last_t)
         line = encode_event(event)
         self._put(line)
         self._last_t = event.t_s
@@ -344,18 +344,6 @@ class SessionWriter:
 
 
 _SRC = {DskBytes: "dsk", IwText: "iw", Truth: "truth", PoseReset: "pose", MapSwap: "map"}
-
-
-def _with_t(event: Event, t_s: float) -> Event:
-    if isinstance(event, DskBytes):
-        return DskBytes(t_s, event.data)
-    if isinstance(event, IwText):
-        return IwText(t_s, event.rc, event.text, event.stderr, event.iface, event.t_start_s)
-    if isinstance(event, PoseReset):
-        return PoseReset(t_s, event.x, event.y, event.theta, event.cov, event.reason)
-    if isinstance(event, MapSwap):
-        return MapSwap(t_s, event.map_hash, event.source)
-    return Truth(t_s, event.x, event.y, event.theta)
 
 
 def pace(
