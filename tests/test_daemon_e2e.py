@@ -370,9 +370,13 @@ def test_live_daemon_end_to_end(tmp_path: Path, mosquitto: Mosquitto) -> None:  
         assert status2["started_from"].startswith("saved pose"), status2["started_from"]
         # its first message is the belief it starts from: the saved pose, widened a little
         cov = first["cov"]
-        # local, not uniform over 10 x 10 m (about 16 m² of particle spread, reported x 3,
-        # plus the map term 2 x cov_map_factor x spacing² = 2 x 0.10 x 1.2² = 0.29 m²)
-        assert cov[0] + cov[4] < 4.0, cov
+        # the saved covariance, widened by its few seconds of age and drawn afresh (2,000
+        # particles: allow a quarter more and 0.2 m², as for the map swap above); and local,
+        # not uniform over 10 x 10 m (reported about 3 x 16 m² + 0.29 m² of map term = 50 m²).
+        # A saved pose was converged, so its trace is at most 2 R² / 5.991 = 7.7 m² (R 4.8 m).
+        saved_trace = saved["cov"][0] + saved["cov"][4]
+        assert cov[0] + cov[4] < 1.25 * saved_trace + 0.2, (saved["cov"], cov)
+        assert cov[0] + cov[4] < 12.0, cov
         assert math.hypot(first["x"] - saved["x"], first["y"] - saved["y"]) < 0.5
         h.sub.wait_for(  # the robot drove on meanwhile; WiFi pulls the estimate along
             lambda: [
