@@ -292,13 +292,6 @@ class Localizer:
         self._last_estimate = None
         self.filter.reset_gaussian(est.x, est.y, est.theta, cov)
 
-    def swap_map(self, radio_map: RadioMap, t_s: float) -> list[PoseRecord]:
-        """:meth:`set_map`, then the new filter's estimate as a record at ``t_s`` (what a
-        :class:`MapSwap` event does once its map is found)."""
-        self.core_stats.map_swaps += 1
-        self.set_map(radio_map)
-        return [self.record_now(t_s)]
-
     def record_now(self, t_s: float) -> PoseRecord:
         """A record of the filter's estimate now (after a reset), carried forward by the
         pending odometry like every record; it counts as a record."""
@@ -344,7 +337,9 @@ class Localizer:
                     event.source or "no source",
                 )
                 return []
-            return self.swap_map(radio_map, event.t_s)
+            st.map_swaps += 1
+            self.set_map(radio_map)
+            return [self.record_now(event.t_s)]
         raise TypeError(f"not an event: {type(event).__name__}")
 
     def run(self, events: Iterable[Event]) -> Iterator[PoseRecord]:

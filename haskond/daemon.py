@@ -508,6 +508,7 @@ class Daemon:
         self._next_watchdog = 0.0
         self._next_particles = 0.0
         self._published_times: collections.deque[float] = collections.deque()
+        self._incoming_map: tuple[str, RadioMap] | None = None  # (hash, map) while swapping
         self._seq = 0
         self._watchdog_s = self.notifier.watchdog_period_s()
 
@@ -583,6 +584,7 @@ class Daemon:
             publish=cfg.filter.publish,
             lag_compensation=cfg.filter.lag_compensation,
             skip_stale=cfg.filter.skip_stale,
+            map_resolver=self._map_swapped_in,
         )
         restart = self._restart_belief()
         release_memory()
@@ -1063,8 +1065,13 @@ class Daemon:
         if new_hash == self.map_hash:
             log.info("map unchanged (hash %s)", new_hash)
             return
-        swap = self._log_event(MapSwap(self._reset_time(), new_hash, map_source(self.cfg)))
-        records = loc.swap_map(radio_map, swap.t_s)
+        # through the core like a replayed swap: the logged event, resolved to this map
+        self._incoming_map = (new_hash, radio_map)
+        try:
+            swap = MapSwap(self._reset_time(), new_hash, map_source(self.cfg))
+            records = loc.handle(self._log_event(swap))
+        finally:
+            self._incoming_map = None
         self.map_size = (radio_map.n_landmarks, radio_map.n_aps)
         del radio_map
         release_memory()
@@ -1077,6 +1084,11 @@ class Daemon:
             *self.map_size,
             new_hash,
         )
+
+    def _map_swapped_in(self, swap: MapSwap) -> RadioMap | None:
+        """The core's resolver: the map :meth:`_map_loaded` is swapping in, by its hash."""
+        incoming = self._incoming_map
+        return incoming[1] if incoming is not None and incoming[0] == swap.map_hash else None
 
     # -- shutdown ---------------------------------------------------------------------------
 
