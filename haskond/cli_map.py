@@ -1,0 +1,124 @@
+"""``haskond map build | report``: radio maps from KONSENS' MongoDB and their quality
+(docs/map-building.md).
+
+[IO] command line: prints reports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from haskond.cli_args import Subparsers, positive_int, unix_time_arg
+
+
+def add_parser(sub: Subparsers) -> None:
+    m = sub.add_parser(
+        "map",
+        help="build radio maps from KONSENS' MongoDB and report on their quality",
+        description="Radio maps: build one from the positioned scans KONSENS stored, or "
+        "report on a map file (docs/map-building.md).",
+    )
+    msub = m.add_subparsers(dest="map_command", required=True, metavar="MAPCOMMAND")
+    b = msub.add_parser(
+        "build",
+        help="aggregate stored positioned scans into a radio map file",
+        description="One landmark per distinct stored position; per AP the mean, std "
+        "(ddof 0; 0 for a single sample) and detection count, and the scans per landmark, "
+        "computed in MongoDB's aggregation pipeline.",
+    )
+    b.add_argument("--mongo", required=True, metavar="URI", help="MongoDB URI")
+    # defaults resolved when the command runs: no numpy/pymongo import for other commands
+    b.add_argument("--db", metavar="NAME", help="database (default rfkon)")
+    b.add_argument("--collection", metavar="NAME", help="collection (default RFKON_MB_WiFi)")
+    b.add_argument(
+        "--since",
+        type=unix_time_arg,
+        metavar="T",
+        help="only scans with node time t >= T (Unix seconds or ISO 8601; UTC if no zone)",
+    )
+    b.add_argument(
+        "--min-samples",
+        type=positive_int,
+        default=1,
+        metavar="K",
+        help="drop landmarks with fewer than K scans (default 1: keep all)",
+    )
+    b.add_argument("--floor", type=int, metavar="F", help="only scans on this floor")
+    b.add_argument("--map", dest="map_id", metavar="ID", help="only scans with this map id")
+    b.add_argument("--out", required=True, metavar="FILE", help="radio map JSON to write")
+    b.set_defaults(func=_cmd_map_build)
+    r = msub.add_parser(
+        "report",
+        help="quality report of a radio map (optionally a PNG)",
+        description="Landmarks, APs, samples and APs heard per landmark, cells without "
+        "data, APs heard at only one landmark; --png draws the landmarks and one AP's RSS "
+        "(needs matplotlib: pip install 'rfkon[plot]').",
+    )
+    r.add_argument("map", metavar="MAP", help="radio map JSON file")
+    r.add_argument("--png", metavar="FILE", help="also draw the map to this PNG file")
+    r.add_argument("--ap", metavar="BSSID", help="AP whose RSS to draw (default: most heard)")
+    r.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    r.set_defaults(func=_cmd_map_report)
+
+
+def _cmd_map_build(args: argparse.Namespace) -> int:
+    from haskond.errors import MapStoreError, RadioMapError
+    from haskond.mapbuild import DEFAULT_COLLECTION, DEFAULT_DB
+    from haskond.mapstore import build_radio_map
+
+    try:
+        built = build_radio_map(
+            args.mongo,
+            args.db or DEFAULT_DB,
+            floor=args.floor,
+            map_id=args.map_id,
+            since=args.since,
+            min_samples=args.min_samples,
+            collection=args.collection or DEFAULT_COLLECTION,
+        )
+        built.radio_map.save(args.out)
+    except (MapStoreError, RadioMapError, OSError) as err:
+        print(f"haskond map build: error: {err}", file=sys.stderr)
+        return 1
+    s = built.stats
+    print(
+        f"haskond map build: {s.landmarks} landmarks, {s.aps} APs, {s.scans} scans, "
+        f"{s.readings} readings to {args.out}; dropped {s.landmarks_dropped} landmarks "
+        f"({s.scans_dropped} scans) under --min-samples {args.min_samples}; skipped "
+        f"{s.readings_malformed} malformed readings, {s.readings_repeated} repeated readings, "
+        f"{s.messages_malformed_pos} messages with a malformed pos",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _cmd_map_report(args: argparse.Namespace) -> int:
+    import json
+
+    from haskond.errors import RadioMapError
+    from haskond.mapreport import report_map
+    from haskond.radiomap import RadioMap
+
+    try:
+        radio_map = RadioMap.load(args.map)
+        report = report_map(radio_map)
+        ap = report.choose_ap(args.ap)
+    except RadioMapError as err:
+        print(f"haskond map report: error: {err}", file=sys.stderr)
+        return 1
+    print(json.dumps(report.to_dict()) if args.json else report.text())
+    if args.png is None:
+        return 0
+    from haskond.mapplot import PlotUnavailableError, render_png
+
+    try:
+        render_png(radio_map, report, args.png, ap=ap)
+    except PlotUnavailableError as err:
+        print(f"haskond map report: cannot draw {args.png}: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"haskond map report: error: {err}", file=sys.stderr)
+        return 1
+    print(f"haskond map report: drew {args.png} (AP {ap})", file=sys.stderr)
+    return 0
