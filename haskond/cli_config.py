@@ -22,11 +22,24 @@ def add_parser(sub: Subparsers) -> None:
     c = csub.add_parser(
         "check",
         help="validate a config file (as haskond run would) without starting",
-        description="Parse and validate FILE with the HASKOND_* environment; exit 0 when "
-        "it is valid, 2 otherwise (the message names the key and the allowed values).",
+        description="Parse and validate FILE with the HASKOND_* environment, then check "
+        "what haskond run would fail on at start-up: the map file exists and is a valid "
+        "map, the MQTT password/TLS files are readable, the record and state directories "
+        "are writable. Exit 0 when all is well, 2 otherwise with one line naming the key "
+        "(or the environment variable that set it) and what is allowed (docs/config.md).",
     )
-    c.add_argument("file", metavar="FILE")
-    c.add_argument("--show", action="store_true", help="print the effective config as JSON")
+    c.add_argument("file", metavar="FILE", help="the TOML config file")
+    c.add_argument(
+        "--show",
+        action="store_true",
+        help="print the effective config as JSON instead of 'FILE: ok' (default: off)",
+    )
+    c.add_argument(
+        "--syntax-only",
+        action="store_true",
+        help="check keys, types and ranges only, not the files and directories it names "
+        "(for a config meant for another machine; default: off)",
+    )
     c.set_defaults(func=run_check)
 
 
@@ -35,11 +48,18 @@ def run_check(args: argparse.Namespace) -> int:
 
     from haskond.config import to_dict
     from haskond.errors import HaskondError
+    from haskond.preflight import check_resources
 
     try:
         cfg = load_config(args.file)
     except (HaskondError, OSError) as err:
         print(f"haskond config check: error: {err}", file=sys.stderr)
+        return 2
+    try:
+        if not args.syntax_only:
+            check_resources(cfg)
+    except HaskondError as err:
+        print(f"haskond config check: error: {args.file}: {err}", file=sys.stderr)
         return 2
     if args.show:
         print(json.dumps(to_dict(cfg), indent=2, sort_keys=True))
@@ -54,6 +74,10 @@ def load_config(path: str | None, overrides: dict[str, Any] | None = None) -> Co
     import os
 
     from haskond.config import parse_config
+    from haskond.errors import ConfigError
 
-    text = Path(path).read_text(encoding="utf-8") if path else ""
+    try:
+        text = Path(path).read_text(encoding="utf-8") if path else ""
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {err.start})") from None
     return parse_config(text, os.environ, overrides, name=path or "<flags>")

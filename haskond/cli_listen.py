@@ -20,7 +20,12 @@ def add_parser(sub: Subparsers) -> None:
         "message (docs/mqtt.md).",
     )
     r.add_argument("--mqtt", required=True, metavar="URL", help="mqtt://[user@]host[:port]")
-    r.add_argument("--robot", default="+", metavar="ID", help="robot id (default: all)")
+    r.add_argument(
+        "--robot",
+        default="+",
+        metavar="ID",
+        help="robot id, or '+' for every robot (default: %(default)s)",
+    )
     r.add_argument("--json", action="store_true", help="print the messages as JSON lines")
     r.add_argument("--count", type=positive_int, metavar="N", help="exit after N poses")
     r.add_argument("--password-file", metavar="FILE", help="broker password (first line)")
@@ -50,14 +55,14 @@ def run(args: argparse.Namespace) -> int:
     import queue
     import signal
 
-    from haskond.config import parse_mqtt_url
+    from haskond.config import check_robot_id, parse_mqtt_url
     from haskond.errors import HaskondError
     from haskond.mqtt import MqttLink, Topics, read_secret
 
     try:
         endpoint = parse_mqtt_url(args.mqtt, key="--mqtt")
         password = read_secret(args.password_file) if args.password_file else None
-        topics = Topics.of(args.robot)
+        topics = Topics.of(check_robot_id(args.robot, "--robot", allow_all=True))
         inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=10000)
 
         def on_message(topic: str, payload: bytes) -> None:

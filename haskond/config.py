@@ -20,13 +20,40 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
-from haskond.configspec import build_section, coerce, load_toml, merge_sources
+from haskond.configspec import (
+    FILE,
+    Values,
+    build_section,
+    coerce,
+    load_toml,
+    merge_sources,
+    show,
+    source_label,
+)
 from haskond.errors import ConfigError
 from haskond.odometry import DEFAULT_GEOMETRY, RobotGeometry
 
 ENV_PREFIX = "HASKOND_"
 _MQTT_URL = re.compile(r"(mqtts?)://(?:([^@/:]+)@)?(\[[0-9A-Fa-f:.]+\]|[^:/@\[\]]+)(?::(\d+))?/?")
-_ROBOT_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")  # one MQTT topic level: no / + # or spaces
+_ROBOT_ID = re.compile(r"[A-Za-z0-9_.-]{1,64}")  # one MQTT topic level: no / + # or spaces
+ALL_ROBOTS = "+"
+"""The robot id of a listener of every robot (the MQTT single-level wildcard)."""
+
+
+def check_robot_id(robot_id: str, key: str = "robot.id", *, allow_all: bool = False) -> str:
+    """``robot_id`` if it is a robot id: 1-64 of ``A-Z a-z 0-9 _ . -`` (one MQTT topic level,
+    ``rfkon/<id>/pose``), or :data:`ALL_ROBOTS` when ``allow_all`` (a listener). The one
+    check of robot ids: the config's ``robot.id``, ``haskond listen --robot``, ``Topics.of``.
+    Raises ConfigError naming ``key``."""
+    if isinstance(robot_id, str) and (
+        _ROBOT_ID.fullmatch(robot_id) or (allow_all and robot_id == ALL_ROBOTS)
+    ):
+        return robot_id
+    everyone = f" or {ALL_ROBOTS!r} (every robot)" if allow_all else ""
+    raise ConfigError(
+        f"{key}: {show(robot_id)} must be 1-64 of A-Z a-z 0-9 _ . -{everyone} "
+        "(it is an MQTT topic level)"
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -263,12 +290,79 @@ def parse_mqtt_url(url: str, key: str = "mqtt.url") -> MqttEndpoint:
 
 def _check_range(path: str, value: Any) -> None:
     if path in _POSITIVE and not value > 0:
-        raise ConfigError(f"{path}: {value!r} must be > 0")
+        raise ConfigError(f"{path}: {show(value)} must be > 0")
     if path in _MIN and value < _MIN[path]:
-        raise ConfigError(f"{path}: {value!r} must be >= {_MIN[path]}")
+        raise ConfigError(f"{path}: {show(value)} must be >= {_MIN[path]}")
     if path in _CHOICES and value not in _CHOICES[path]:
         allowed = ", ".join(map(str, _CHOICES[path]))
-        raise ConfigError(f"{path}: {value!r} is not one of {allowed}")
+        raise ConfigError(f"{path}: {show(value)} is not one of {allowed}")
+
+
+# Ranges of [filter.options] (what makes sense for the filter: docs/filter.md); an option
+# outside fails at start-up instead of giving a filter that silently misbehaves.
+_OPTION_POSITIVE = frozenset(
+    [
+        "nu",
+        "sigma_dbm",
+        "sigma_min_dbm",
+        "sigma_max_dbm",
+        "detect_width_db",
+        "k_eff",
+        "gp_length_factor",
+        "gp_sigma_db",
+        "cells_per_spacing",
+        "min_cell_m",
+        "max_probes",
+        "max_cells",
+        "cluster_cell_m",
+        "cov_spread_factor",
+        "cov_still_scans",
+        "converged_radius_m",
+        "converged_radius_spacings",
+        "temper",
+        "recovery_gap_floor",
+    ]
+)
+_OPTION_NON_NEGATIVE = frozenset(
+    [
+        "resample_threshold",
+        "roughen_m",
+        "roughen_rad",
+        "jitter_m",
+        "cov_map_factor",
+        "gp_nugget",
+        "recovery_prior_scans",
+        "detect_prior_scans",
+        "converged_heading_after_m",
+    ]
+)
+_OPTION_FRACTION = frozenset(  # 0 ... 1
+    [
+        "ess_floor",
+        "recovery_max_fraction",
+        "recovery_memory",
+        "recovery_slow_rate",
+        "detect_p_min",
+        "converged_weight",
+        "converged_support",
+        "converged_heading_r",
+    ]
+)
+
+
+def _check_option_range(path: str, key: str, value: Any) -> None:
+    if key == "alpha":
+        if not all(a >= 0 for a in value):
+            raise ConfigError(f"{path}: {show(value)}: every value must be >= 0")
+        return
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        return
+    if key in _OPTION_POSITIVE and not value > 0:
+        raise ConfigError(f"{path}: {show(value)} must be > 0")
+    if key in _OPTION_NON_NEGATIVE and not value >= 0:
+        raise ConfigError(f"{path}: {show(value)} must be >= 0")
+    if key in _OPTION_FRACTION and not 0 <= value <= 1:
+        raise ConfigError(f"{path}: {show(value)} must be in 0 ... 1")
 
 
 @functools.cache
@@ -298,6 +392,10 @@ def _filter_options(table: Any, path: str = "filter.options") -> dict[str, Any]:
         if key == "temper":
             tp = float
         out[key] = coerce(key_path, tp, value, from_text=False)
+        _check_option_range(key_path, key, out[key])
+    low, high = out.get("sigma_min_dbm"), out.get("sigma_max_dbm")
+    if low is not None and high is not None and low > high:
+        raise ConfigError(f"{path}: sigma_min_dbm {low} must be <= sigma_max_dbm {high}")
     return out
 
 
@@ -322,23 +420,25 @@ def parse_config(
     tables = {"filter": {"options": _filter_options}}
     parts: dict[str, Any] = {}
     for sec, cls in _SECTIONS.items():
-        try:
-            parts[sec] = build_section(
-                cls, sec, merged.get(sec, {}), tables=tables.get(sec), check=_check_range
-            )
-        except ConfigError as err:
-            raise ConfigError(f"{name}: {err}") from None
+        parts[sec] = build_section(
+            cls, sec, merged.get(sec, {}), tables=tables.get(sec), check=_check_range, name=name
+        )
     cfg = Config(**parts)
-    _check_whole(cfg, name)
+    _check_whole(cfg, name, merged)
     return cfg
 
 
-def _check_whole(cfg: Config, name: str) -> None:
-    if not _ROBOT_ID.match(cfg.robot.id):
-        raise ConfigError(
-            f"{name}: robot.id: {cfg.robot.id!r} must be 1-64 of A-Z a-z 0-9 _ . - "
-            "(it is an MQTT topic level)"
-        )
+def _blame(merged: Values, path: str, name: str) -> str:
+    """Where the value of ``path`` came from: the file ``name``, a variable, the command line."""
+    sec, _, key = path.partition(".")
+    return source_label(merged.get(sec, {}).get(key, (None, FILE))[1], name)
+
+
+def _check_whole(cfg: Config, name: str, merged: Values) -> None:
+    try:
+        check_robot_id(cfg.robot.id)
+    except ConfigError as err:
+        raise ConfigError(f"{_blame(merged, 'robot.id', name)}: {err}") from None
     try:
         cfg.robot.geometry  # noqa: B018 - RobotGeometry validates itself
     except ConfigError as err:
@@ -352,14 +452,15 @@ def _check_whole(cfg: Config, name: str) -> None:
     try:
         parse_mqtt_url(cfg.mqtt.url)
     except ConfigError as err:
-        raise ConfigError(f"{name}: {err}") from None
+        raise ConfigError(f"{_blame(merged, 'mqtt.url', name)}: {err}") from None
     mq = cfg.mqtt
     if mq.reconnect_max_s < mq.reconnect_min_s:
         raise ConfigError(f"{name}: mqtt.reconnect_max_s must be >= mqtt.reconnect_min_s")
     if (mq.cert_file == "") != (mq.key_file == ""):
         raise ConfigError(f"{name}: mqtt.cert_file and mqtt.key_file go together")
     if cfg.wifi.iface and any(c.isspace() for c in cfg.wifi.iface):
-        raise ConfigError(f"{name}: wifi.iface: {cfg.wifi.iface!r} has whitespace")
+        where = _blame(merged, "wifi.iface", name)
+        raise ConfigError(f"{where}: wifi.iface: {show(cfg.wifi.iface)} has whitespace")
 
 
 def changed_keys(old: Config, new: Config) -> tuple[list[str], list[str]]:

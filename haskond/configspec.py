@@ -37,6 +37,8 @@ __all__ = [
     "merge_sources",
     "mongo_timeout_options",
     "redact_uri",
+    "show",
+    "source_label",
     "unix_time",
 ]
 
@@ -57,6 +59,10 @@ def load_toml(text: str, name: str) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{name}: not valid TOML: {err}") from err
+    except RecursionError:  # tomllib parses nested arrays and inline tables recursively
+        raise ConfigError(f"{name}: not valid TOML: arrays or tables nested too deeply") from None
+    except ValueError as err:  # an integer of more than 4300 digits (int() refuses it)
+        raise ConfigError(f"{name}: not valid TOML: {err}") from None
 
 
 def merge_sources(
@@ -106,31 +112,63 @@ def build_section(
     *,
     tables: Mapping[str, TableParser] | None = None,
     check: Callable[[str, Any], None] | None = None,
+    name: str | None = None,
 ) -> Any:
     """``cls(**values)`` with every value checked against its field's annotation.
 
     ``tables``: keys whose value is a TOML table, parsed by their own function (from the
     file only). ``check(path, value)``: the schema's range checks, after the type check.
     Raises ConfigError naming ``section.key``: unknown key (with the allowed keys), wrong
-    type (with the allowed values); ``cls``'s own validation may raise more.
+    type (with the allowed values); ``cls``'s own validation may raise more. With ``name``
+    (the file), each message starts with where the bad value came from: ``name`` for the
+    file, the variable for the environment (``HASKOND_MQTT_QOS: mqtt.qos: ...``), ``command
+    line`` for a flag.
     """
     hints = typing.get_type_hints(cls)
     tables = tables or {}
     kwargs: dict[str, Any] = {}
     for key, (value, source) in values.items():
         path = f"{section}.{key}"
-        if key not in hints or (key in tables and source != FILE):
-            names = ", ".join(f.name for f in fields(cls))
-            where = "" if source == FILE else f" ({source})"
-            raise ConfigError(f"{path}: unknown key{where}; allowed in [{section}]: {names}")
-        if key in tables:
-            kwargs[key] = tables[key](value, path)
-            continue
-        value = coerce(path, hints[key], value, from_text=source != FILE)
-        if check is not None:
-            check(path, value)
+        try:
+            if key not in hints or (key in tables and source != FILE):
+                names = ", ".join(f.name for f in fields(cls))
+                where = "" if source == FILE or name is not None else f" ({source})"
+                raise ConfigError(f"{path}: unknown key{where}; allowed in [{section}]: {names}")
+            if key in tables:
+                kwargs[key] = tables[key](value, path)
+                continue
+            value = coerce(path, hints[key], value, from_text=source != FILE)
+            if check is not None:
+                check(path, value)
+        except ConfigError as err:
+            if name is None:
+                raise
+            raise ConfigError(f"{source_label(source, name)}: {err}") from None
         kwargs[key] = value
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError as err:
+        if name is None:
+            raise
+        raise ConfigError(f"{name}: {err}") from None
+
+
+def source_label(source: str, name: str) -> str:
+    """Who to blame for a value from ``source`` (a :data:`Values` source): the file
+    ``name``, the environment variable (``HASKOND_MQTT_QOS``), or ``command line``."""
+    if source == FILE:
+        return name
+    return source.removeprefix("environment ")
+
+
+def show(value: Any, limit: int = 40) -> str:
+    """``repr(value)`` cut to about ``limit`` characters, for a one-line error message
+    (a value may be a 400-digit number or an array nested a thousand deep)."""
+    try:
+        text = repr(value)
+    except (ValueError, RecursionError):  # an int over 4300 digits, a too-deep list
+        text = f"<a {type(value).__name__} too large to show>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def allowed(tp: Any) -> str:
@@ -156,7 +194,7 @@ def coerce(path: str, tp: Any, value: Any, *, from_text: bool) -> Any:
     if origin is Literal:
         choices = typing.get_args(tp)
         if value not in choices:
-            raise ConfigError(f"{path}: {value!r} is not {allowed(tp)}")
+            raise ConfigError(f"{path}: {show(value)} is not {allowed(tp)}")
         return value
     args = typing.get_args(tp)
     if origin is not None and type(None) in args:  # X | None: TOML has no null; absent = None
@@ -166,10 +204,16 @@ def coerce(path: str, tp: Any, value: Any, *, from_text: bool) -> Any:
         if not isinstance(value, list | tuple) or not all(
             isinstance(v, int | float) and not isinstance(v, bool) for v in value
         ):
-            raise ConfigError(f"{path}: {value!r} is not {allowed(tp)}")
+            raise ConfigError(f"{path}: {show(value)} is not {allowed(tp)}")
         if len(args) >= 2 and args[1] is not Ellipsis and len(value) != len(args):
             raise ConfigError(f"{path}: needs {len(args)} numbers, got {len(value)}")
-        return tuple(float(v) for v in value)
+        try:
+            numbers = tuple(float(v) for v in value)
+        except OverflowError:
+            raise ConfigError(f"{path}: {show(value)} has a number too large") from None
+        if not all(math.isfinite(v) for v in numbers):
+            raise ConfigError(f"{path}: {show(value)} has a number that is not finite")
+        return numbers
     if from_text and isinstance(value, str) and tp is not str:
         value = _from_text(path, tp, value)
     if tp is bool:
@@ -179,14 +223,17 @@ def coerce(path: str, tp: Any, value: Any, *, from_text: bool) -> Any:
     elif tp is float:
         ok = isinstance(value, int | float) and not isinstance(value, bool)
         if ok:
-            value = float(value)
+            try:
+                value = float(value)
+            except OverflowError:  # an integer beyond the float range (1.8e308)
+                raise ConfigError(f"{path}: {show(value)} is too large for a number") from None
             ok = math.isfinite(value)
     elif tp is str:
         ok = isinstance(value, str)
     else:  # pragma: no cover - only the types above are declared
         ok = isinstance(value, tp)
     if not ok:
-        raise ConfigError(f"{path}: {value!r} is not {allowed(tp)}")
+        raise ConfigError(f"{path}: {show(value)} is not {allowed(tp)}")
     return value
 
 
@@ -198,11 +245,11 @@ def _from_text(path: str, tp: Any, text: str) -> Any:
             return True
         if low in ("false", "0", "no", "off"):
             return False
-        raise ConfigError(f"{path}: {text!r} is not true or false")
+        raise ConfigError(f"{path}: {show(text)} is not true or false")
     try:
         return int(t) if tp is int else float(t)
     except ValueError:
-        raise ConfigError(f"{path}: {text!r} is not {allowed(tp)}") from None
+        raise ConfigError(f"{path}: {show(text)} is not {allowed(tp)}") from None
 
 
 # --------------------------------------------------------------------------- value helpers

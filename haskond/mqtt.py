@@ -38,7 +38,7 @@ finally:
         del sys.modules["dns"]
 from paho.mqtt.enums import CallbackAPIVersion  # noqa: E402
 
-from haskond.config import MqttEndpoint  # noqa: E402
+from haskond.config import MqttEndpoint, check_robot_id  # noqa: E402
 from haskond.errors import ConfigError  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -60,8 +60,8 @@ class Topics:
 
     @classmethod
     def of(cls, robot: str) -> Topics:
-        """``rfkon/<robot>/...``."""
-        base = f"rfkon/{robot}"
+        """``rfkon/<robot>/...``; ConfigError for a robot id that is not one topic level."""
+        base = f"rfkon/{check_robot_id(robot, 'robot', allow_all=True)}"
         return cls(f"{base}/pose", f"{base}/status", f"{base}/particles", f"{base}/initialpose")
 
 

@@ -5,21 +5,25 @@ from __future__ import annotations
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from haskond.config import (
     Config,
     changed_keys,
+    check_robot_id,
     parse_config,
     parse_mqtt_url,
     to_dict,
 )
 from haskond.errors import ConfigError
+from haskond.mqtt import Topics
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "systemd" / "haskond.toml"
 MINIMAL = '[map]\nfile = "/srv/map.json"\n'
+MAP = ROOT / "tests" / "data" / "maps" / "paper_synthetic.json"
 
 
 def test_defaults_need_only_a_map() -> None:
@@ -86,7 +90,7 @@ def test_filter_options_are_checked_against_the_filter() -> None:
         (MINIMAL + '[mqtt]\nurl = "http://broker"\n', {}, "mqtt.url: 'http://broker' is not"),
         (MINIMAL + '[mqtt]\ncert_file = "c.pem"\n', {}, "cert_file and mqtt.key_file go together"),
         (MINIMAL, {"HASKOND_SERIAL_BAUD": "x"}, "serial.baud: 'x' is not an integer"),
-        (MINIMAL, {"HASKOND_SERIAL_SPEED": "1"}, "serial.speed: unknown key (environment"),
+        (MINIMAL, {"HASKOND_SERIAL_SPEED": "1"}, "HASKOND_SERIAL_SPEED: serial.speed: unknown key"),
         (MINIMAL, {"HASKOND_NOPE": "1"}, "HASKOND_NOPE: unknown variable"),
         (MINIMAL, {"HASKOND_MQTT_PARTICLES": "maybe"}, "mqtt.particles: 'maybe' is not true"),
         ("[robot]\n  id = \n", {}, "not valid TOML"),
@@ -136,14 +140,14 @@ def test_example_config_is_valid_and_documented() -> None:
 
 def test_config_check_command(tmp_path: Path) -> None:
     good = tmp_path / "good.toml"
-    good.write_text(MINIMAL)
+    good.write_text(f'[map]\nfile = "{MAP}"\n[state]\ndir = "{tmp_path}"\n')
     bad = tmp_path / "bad.toml"
     bad.write_text(MINIMAL + "[mqtt]\nqos = 5\n")
     run = [sys.executable, "-m", "haskond", "config", "check"]
     ok = subprocess.run([*run, str(good)], capture_output=True, text=True, check=False)
     assert ok.returncode == 0 and "ok" in ok.stdout
     shown = subprocess.run([*run, "--show", str(good)], capture_output=True, text=True, check=False)
-    assert '"file": "/srv/map.json"' in shown.stdout
+    assert f'"file": "{MAP}"' in shown.stdout
     no = subprocess.run([*run, str(bad)], capture_output=True, text=True, check=False)
     assert no.returncode == 2
     assert "mqtt.qos: 5 is not one of 0, 1, 2" in no.stderr
@@ -183,3 +187,143 @@ def test_shared_value_helpers() -> None:
     assert mongo_timeout_options("mongodb://h/?serverSelectionTimeoutMS=9", 2.5) == {
         "connectTimeoutMS": 2500
     }
+
+
+# --------------------------------------------------------------------------- robot ids
+
+
+@pytest.mark.parametrize("robot", ["", "a/#", "a/b", "+", "#", "r 1", "x" * 65, "r\n"])
+def test_a_bad_robot_id_is_refused_everywhere(robot: str) -> None:
+    """One validator: the config's robot.id, Topics.of (the daemon and listen)."""
+    with pytest.raises(ConfigError, match="must be 1-64 of"):
+        check_robot_id(robot)
+    with pytest.raises(ConfigError, match=r"robot\.id: .* must be 1-64 of"):
+        parse_config(MINIMAL + f"[robot]\nid = {robot!r}\n".replace("'", '"'))
+    if robot != "+":
+        with pytest.raises(ConfigError, match="must be 1-64 of"):
+            Topics.of(robot)
+
+
+def test_robot_ids_that_are_allowed() -> None:
+    assert check_robot_id("robot-1.a_B") == "robot-1.a_B"
+    assert check_robot_id("+", allow_all=True) == "+"
+    assert Topics.of("+").pose == "rfkon/+/pose"
+    assert parse_config(MINIMAL, {"HASKOND_ROBOT_ID": "r2"}).robot.id == "r2"
+
+
+@pytest.mark.parametrize("robot", ["a/#", "", "#"])
+def test_listen_refuses_a_bad_robot_id(run_haskond: Any, robot: str) -> None:
+    """Before: ``--robot 'a/#'`` subscribed ``rfkon/a/#/pose``, ``''`` ``rfkon//pose``."""
+    proc = run_haskond("listen", "--mqtt", "mqtt://127.0.0.1:1", "--robot", robot, timeout_s=20)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        f"haskond listen: error: --robot: {robot!r} must be 1-64 of A-Z a-z 0-9 _ . - or '+' "
+        "(every robot) (it is an MQTT topic level)"
+    ]
+
+
+def test_a_robot_id_from_the_environment_is_blamed_on_the_variable() -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_config(MINIMAL, {"HASKOND_ROBOT_ID": "a/b"}, name="robot.toml")
+    assert str(err.value).startswith("HASKOND_ROBOT_ID: robot.id: 'a/b'")
+
+
+# --------------------------------------------------------------------------- config check
+
+
+def _one_error_line(proc: Any) -> str:
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("haskond config check: error: "), lines
+    assert len(lines[0]) < 300, lines[0]
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("value", "needle"),
+    [
+        ("9" * 400, "robot.wheel_radius_m: 99999"),  # OverflowError: int too large for float
+        ("9" * 5000, "not valid TOML: Exceeds the limit"),  # int() refuses > 4300 digits
+        ("[" * 5000 + "]" * 5000, "not valid TOML: arrays or tables nested too deeply"),
+        ("[" * 200 + "]" * 200, "robot.wheel_radius_m: [[[[[["),  # parses; repr cut short
+    ],
+)
+def test_config_check_huge_and_deep_values_are_one_line(
+    run_haskond: Any, tmp_path: Path, value: str, needle: str
+) -> None:
+    """Before: an OverflowError / RecursionError traceback and exit 1."""
+    conf = tmp_path / "robot.toml"
+    conf.write_text(f"{MINIMAL}[robot]\nwheel_radius_m = {value}\n")
+    line = _one_error_line(run_haskond("config", "check", "--syntax-only", str(conf)))
+    assert needle in line
+
+
+def test_a_huge_alpha_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"alpha: .* has a number too large"):
+        parse_config(MINIMAL + f"[filter.options]\nalpha = [{'9' * 400}, 0, 0, 0]\n")
+
+
+def test_an_environment_variable_is_blamed_for_its_value(run_haskond: Any, tmp_path: Path) -> None:
+    """Before: ``HASKOND_MQTT_QOS=abc`` was reported as ``robot.toml: mqtt.qos: ...``."""
+    conf = tmp_path / "robot.toml"
+    conf.write_text(MINIMAL)
+    proc = run_haskond("config", "check", str(conf), env={"HASKOND_MQTT_QOS": "abc"})
+    line = _one_error_line(proc)
+    assert (
+        line == "haskond config check: error: HASKOND_MQTT_QOS: mqtt.qos: 'abc' is not an integer"
+    )
+
+
+def _config(tmp_path: Path, extra: str = "", map_file: Path | str = MAP) -> str:
+    state = tmp_path / "state"
+    return f'[map]\nfile = "{map_file}"\n[state]\ndir = "{state}"\n{extra}'
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        ('[mqtt]\npassword_file = "{tmp}/nope"\n', "mqtt.password_file: {tmp}/nope does not exist"),
+        ('[mqtt]\nca_file = "{tmp}"\n', "mqtt.ca_file: {tmp} is a directory"),
+        ('[record]\nfile = "{tmp}/no/dir/run.jsonl"\n', "the directory {tmp}/no/dir does not"),
+        ('[record]\nfile = "{tmp}"\n', "record.file: {tmp} is a directory"),
+        ('[state]\ndir = "{tmp}/plain/sub"\n', "state.dir: the state directory {tmp}/plain"),
+        ("[filter.options]\nsigma_dbm = -5.0\n", "filter.options.sigma_dbm: -5.0 must be > 0"),
+        ("[filter.options]\nconverged_weight = 1.5\n", "converged_weight: 1.5 must be in 0"),
+        (
+            "[filter.options]\nsigma_min_dbm = 8.0\nsigma_max_dbm = 3.0\n",
+            "sigma_min_dbm 8.0 must be <= sigma_max_dbm 3.0",
+        ),
+    ],
+)
+def test_config_check_finds_what_run_would_fail_on(
+    run_haskond: Any, tmp_path: Path, extra: str, needle: str
+) -> None:
+    """Before: all of these passed ``config check`` (``haskond run`` failed, or ran with a
+    nonsensical filter)."""
+    (tmp_path / "plain").write_text("a file where a directory should be")
+    # a case that sets state.dir itself gets no [state] section from _config
+    text = f'[map]\nfile = "{MAP}"\n' if "[state]" in extra else _config(tmp_path)
+    conf = tmp_path / "robot.toml"
+    conf.write_text(text + extra.format(tmp=tmp_path))
+    line = _one_error_line(run_haskond("config", "check", str(conf)))
+    assert needle.format(tmp=tmp_path) in line
+
+
+@pytest.mark.parametrize("map_text", [None, "{not json", '{"landmarks": []}'])
+def test_config_check_loads_the_map(run_haskond: Any, tmp_path: Path, map_text: str | None) -> None:
+    """A missing or malformed map file fails ``config check`` as it fails ``run``."""
+    map_file = tmp_path / "map.json"
+    if map_text is not None:
+        map_file.write_text(map_text)
+    conf = tmp_path / "robot.toml"
+    conf.write_text(_config(tmp_path, map_file=map_file))
+    line = _one_error_line(run_haskond("config", "check", str(conf)))
+    assert f"robot.toml: map.file: {map_file}" in line
+    ok = run_haskond("config", "check", "--syntax-only", str(conf))
+    assert ok.returncode == 0, ok.stderr
+
+
+def test_config_check_of_a_file_that_is_not_text(run_haskond: Any, tmp_path: Path) -> None:
+    conf = tmp_path / "robot.toml"
+    conf.write_bytes(b"\xff\xfe[map]\n")
+    assert "not UTF-8 text" in _one_error_line(run_haskond("config", "check", str(conf)))
