@@ -65,7 +65,7 @@ PAPER_TABLE1: dict[int, dict[str, float | int | None]] = {
     300: {"mean_m": 0.7606, "max_m": 2.7, "over_1m": None, "over_2m": 2},  # runs 2, 8: 2.4, 2.7 m
     1000: {"mean_m": 0.1495, "max_m": None, "over_1m": None, "over_2m": None},
 }
-# Issue 2's targets for the project default over --runs 100.
+# The project's accuracy targets for its default filter, judged over --runs 100.
 TARGET_MEAN_M = {300: 0.10, 1000: 0.05}
 TARGET_MAX_M = 0.5
 
@@ -210,7 +210,7 @@ def render(
         if verdicts:
             lines += [
                 "",
-                "Project targets for the default (issue 2, judged over --runs 100):",
+                "Accuracy targets of this project for its default filter (judged over --runs 100):",
                 *verdicts,
                 "  (few runs move the mean by a few cm; run with --runs 100 to judge)",
             ]

@@ -110,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
             m = RadioMap.load(path)
             maps[m.content_hash()] = m
         with contextlib.ExitStack() as stack:
-            log_file = stack.enter_context(open(args.log, encoding="utf-8"))
+            # bytes: a line that is not UTF-8 is one corrupt record, not the end of the replay
+            log_file = stack.enter_context(open(args.log, "rb"))
             session = read_session(log_file)
             if args.out == "-":
                 out = sys.stdout
@@ -209,7 +210,7 @@ def _replay_summary(
             continue
         lines.append(
             f"  error, {label:<17}: n={fig.n} mean={fig.mean_m:.3f} median={fig.median_m:.3f} "
-            f"p95={fig.p95_m:.3f} max={fig.max_m:.3f} m"
+            f"p95={fig.p95_m:.3f} max={fig.max_m:.3f} m{_NOTE.get(label, '')}"
         )
     if summary.t_converged_s is not None:
         lines.append(f"  first converged at t={summary.t_converged_s:.3f} s")
@@ -243,7 +244,25 @@ def _replay_summary(
         )
     lines.append(
         f"  filter: {flt['resamples']} resamples, {flt['injected']} particles injected, "
-        f"{flt['unknown_bssids']} unknown BSSIDs; log: {read_stats.records} records, "
-        f"{read_stats.unknown_src} unknown sources, {read_stats.truncated} truncated"
+        f"{flt['unknown_bssids']} unknown BSSIDs"
     )
+    lines.append(_log_line(read_stats))
     return "\n".join(lines)
+
+
+_NOTE = {
+    "all poses": " (includes the global-localisation start: the filter begins without a pose)",
+}
+
+
+def _log_line(st: ReadStats) -> str:
+    """The session log's reading counters, naming the corrupt lines skipped."""
+    corrupt = f"{st.corrupt} corrupt lines skipped"
+    if st.corrupt_lines:
+        more = ", ..." if st.corrupt > len(st.corrupt_lines) else ""
+        word = "line" if st.corrupt == 1 else "lines"
+        corrupt += f" ({word} {', '.join(map(str, st.corrupt_lines))}{more})"
+    return (
+        f"  log: {st.records} records, {st.unknown_src} unknown sources, {corrupt}, "
+        f"{st.truncated} truncated last line, {st.headers} repeated headers (writer restarts)"
+    )

@@ -62,6 +62,14 @@ class ReadStats:
     unknown_src: int = 0  # records of an unknown source, skipped
     blank_lines: int = 0  # empty lines, skipped
     truncated: int = 0  # 1 if the last line was cut short (writer killed), else 0
+    corrupt: int = 0  # lines before the last that do not parse, skipped
+    corrupt_lines: list[int] = field(default_factory=list)  # their line numbers (first 10)
+    headers: int = 0  # later headers of the same robot (a writer restarted), skipped
+
+
+MAX_LISTED_LINES = 10
+"""Corrupt lines whose number :class:`ReadStats` keeps and the reader warns about; the
+rest are only counted."""
 
 
 def _finite(name: str, value: Any) -> float:
@@ -231,10 +239,15 @@ class SessionReader:
     """A session log opened for reading: :attr:`header` at once, then events by iteration.
 
     Events come in file order at full speed (pace them with :func:`pace`). Timestamps must
-    not go backwards. A last line that does not parse is a truncated write (the writer was
-    killed): it is logged, counted in ``stats.truncated`` and ends the iteration. Any other
-    bad line raises ``SessionLogError`` naming its line number; unknown sources are skipped
-    and counted. Iterate once.
+    not go backwards (``SessionLogError`` naming the line). A last line that does not parse
+    is a truncated write (the writer was killed): it is logged, counted in
+    ``stats.truncated`` and ends the iteration. A bad line before it is skipped with a
+    warning naming its line number and counted in ``stats.corrupt`` (the first
+    :data:`MAX_LISTED_LINES` numbers in ``stats.corrupt_lines``); unknown sources are skipped
+    and counted. A later header line (a writer that restarted and appended) is skipped and
+    counted in ``stats.headers`` when its format version and robot geometry are the first
+    header's; one of another version or robot raises ``SessionLogError`` (another log was
+    appended). Iterate once.
     """
 
     def __init__(self, lines: Iterable[str | bytes], name: str = "<session>") -> None:
@@ -267,11 +280,17 @@ class SessionReader:
                 st.unknown_src += 1
                 continue
             except SessionLogError as err:
+                if self._later_header(line, lineno):
+                    continue
                 if pending is None:  # nothing follows: a write cut short by a kill
                     st.truncated = 1
                     log.warning("%s:%d: truncated last record ignored (%s)", self.name, lineno, err)
                     return
-                raise SessionLogError(f"{self.name}:{lineno}: {err}") from err
+                st.corrupt += 1
+                if len(st.corrupt_lines) < MAX_LISTED_LINES:
+                    st.corrupt_lines.append(lineno)
+                    log.warning("%s:%d: corrupt record skipped (%s)", self.name, lineno, err)
+                continue
             if event.t_s < last_t:
                 raise SessionLogError(
                     f"{self.name}:{lineno}: timestamp {event.t_s} goes back from {last_t}"
@@ -279,6 +298,24 @@ class SessionReader:
             last_t = event.t_s
             st.records += 1
             yield event
+
+    def _later_header(self, line: str | bytes, lineno: int) -> bool:
+        """True (and counted) if ``line`` is a header matching the first; raises for a
+        header of another robot or version; False for anything that is not a header."""
+        try:
+            header = decode_header(line)
+        except SessionLogError:
+            return False
+        first = self.header
+        if header.version != first.version or header.robot != first.robot:
+            raise SessionLogError(
+                f"{self.name}:{lineno}: a second header of another robot geometry or "
+                f"version (another log appended?): {header.robot} v{header.version}, the "
+                f"first is {first.robot} v{first.version}"
+            )
+        self.stats.headers += 1
+        log.info("%s:%d: a later header (the writer restarted) skipped", self.name, lineno)
+        return True
 
 
 def read_session(fileobj: Iterable[str | bytes], name: str | None = None) -> SessionReader:

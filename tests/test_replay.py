@@ -493,22 +493,79 @@ def test_cli_missing_map_exits_1(short_log: Path, capsys: pytest.CaptureFixture[
     [
         "not json at all\n",
         '{"format":"rfkon-session","version":99,"robot":{}}\n',
-        "header-ok\n",  # replaced below: a good header, then a corrupt middle record
     ],
-    ids=["no-header", "bad-version", "corrupt-record"],
+    ids=["no-header", "bad-version"],
 )
 def test_cli_corrupt_log_exits_1(
-    content: str, short_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    content: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    if content == "header-ok\n":
-        lines = short_log.read_text(encoding="utf-8").splitlines(keepends=True)
-        content = "".join([*lines[:50], '{"t": "soon", "src": "dsk"}\n', *lines[50:60]])
     log = tmp_path / "bad.jsonl"
     log.write_text(content, encoding="utf-8")
     code, _, err = _run(["replay", str(log), "--map", str(MAPS / "paper_synthetic.json")], capsys)
     assert code == 1
     assert err.splitlines()[-1].startswith("haskond replay: error:")
     assert "bad.jsonl" in err.splitlines()[-1]
+
+
+def _replay_cli(run_haskond: Any, log: Path, *extra: str) -> Any:
+    proc = run_haskond("replay", str(log), "--map", str(MAPS / "paper_synthetic.json"), *extra)
+    assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+@pytest.mark.parametrize(
+    "bad_line",
+    [b'{"t": "soon", "src": "dsk"}\n', b"\xff\xfe not UTF-8\n", b'{"t": 5000.1, "src\n'],
+    ids=["bad-record", "not-utf8", "cut-short"],
+)
+def test_cli_corrupt_middle_line_is_skipped_and_counted(
+    run_haskond: Any, short_log: Path, tmp_path: Path, bad_line: bytes
+) -> None:
+    """Before: the replay stopped at the corrupt line (exit 1 after the poses before it);
+    now the line is skipped with a warning naming it, the summary counts it, and the poses
+    are those of the log without it."""
+    lines = short_log.read_bytes().splitlines(keepends=True)
+    log = tmp_path / "bad.jsonl"
+    log.write_bytes(b"".join([*lines[:50], bad_line, *lines[50:]]))
+    want = _replay_cli(run_haskond, short_log).stdout
+    got = _replay_cli(run_haskond, log)
+    assert got.stdout == want and len(want.splitlines()) >= 8
+    assert "bad.jsonl:51: corrupt record skipped" in got.stderr
+    assert "1 corrupt lines skipped (line 51)" in got.stderr
+
+
+def test_cli_truncated_last_line_is_read_up_to_it(
+    run_haskond: Any, short_log: Path, tmp_path: Path
+) -> None:
+    """A crash mid-write: every complete record is replayed, with a warning."""
+    log = tmp_path / "cut.jsonl"
+    text = short_log.read_bytes()
+    log.write_bytes(text + text.splitlines(keepends=True)[-1][:25])
+    want = _replay_cli(run_haskond, short_log).stdout
+    got = _replay_cli(run_haskond, log)
+    assert got.stdout == want
+    assert "cut.jsonl:561: truncated last record ignored" in got.stderr
+    assert "1 truncated last line" in got.stderr
+
+
+def test_cli_repeated_header_is_reported_in_the_summary(
+    run_haskond: Any, short_log: Path, tmp_path: Path
+) -> None:
+    """A restarted writer appending to its log: the second header is skipped and counted."""
+    lines = short_log.read_bytes().splitlines(keepends=True)
+    log = tmp_path / "restarted.jsonl"
+    log.write_bytes(b"".join([*lines[:300], lines[0], *lines[300:]]))
+    got = _replay_cli(run_haskond, log)
+    assert got.stdout == _replay_cli(run_haskond, short_log).stdout
+    assert "1 repeated headers" in got.stderr
+
+
+def test_cli_summary_with_out_dash_goes_to_stderr(run_haskond: Any, short_log: Path) -> None:
+    """``--out - --summary``: stdout holds only pose lines, the summary is on stderr."""
+    got = _replay_cli(run_haskond, short_log, "--out", "-", "--summary")
+    assert all(json.loads(line)["n_particles"] == 1000 for line in got.stdout.splitlines())
+    assert "haskond replay: " in got.stderr and "error, all poses" in got.stderr
+    assert "global-localisation start" in got.stderr
 
 
 def test_cli_missing_log_and_binary_log_exit_1(

@@ -161,11 +161,64 @@ def test_last_line_without_newline_but_complete_is_kept() -> None:
     assert got == events and reader.stats.truncated == 0
 
 
-def test_corrupt_line_in_the_middle_names_its_line_number() -> None:
-    lines = write_log([Truth(float(i), 0.0, 0.0, 0.0) for i in range(4)]).splitlines(True)
-    lines[2] = lines[2][:10] + "\n"  # record 2 of 4, line 3 of the file
+def test_corrupt_line_in_the_middle_is_skipped_with_a_warning_naming_it(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Before: the first corrupt line ended the read with SessionLogError (the replay
+    aborted, 51 of 117 poses written)."""
+    events = [Truth(float(i), 0.0, 0.0, 0.0) for i in range(5)]
+    lines = write_log(events).splitlines(True)
+    lines[2] = lines[2][:10] + "\n"  # record 2 of 5, line 3 of the file
     reader = read_session(io.StringIO("".join(lines)), name="run.jsonl")
-    with pytest.raises(SessionLogError, match=r"run\.jsonl:3:"):
+    with caplog.at_level(logging.WARNING, logger="haskond.sessionlog"):
+        got = list(reader)
+    assert got == [events[0], *events[2:]]
+    assert (reader.stats.corrupt, reader.stats.corrupt_lines) == (1, [3])
+    assert (reader.stats.records, reader.stats.truncated) == (4, 0)
+    assert "run.jsonl:3: corrupt record skipped" in caplog.text
+
+
+def test_many_corrupt_lines_are_all_counted_and_the_first_listed() -> None:
+    events = [Truth(float(i), 0.0, 0.0, 0.0) for i in range(40)]
+    lines = write_log(events).splitlines(True)
+    for i in range(2, 40, 2):  # 19 corrupt lines (3, 5, ... of the file), the last intact
+        lines[i] = "{garbage\n"
+    reader, got = read_all("".join(lines))
+    # line i of the file holds event i - 1: events 1, 3, ..., 37 are lost
+    assert got == [e for k, e in enumerate(events) if k % 2 == 0 or k == 39]
+    assert reader.stats.corrupt == 19
+    assert reader.stats.corrupt_lines == list(range(3, 3 + 2 * 10, 2))
+
+
+def test_a_line_that_is_not_utf8_is_one_corrupt_record() -> None:
+    """Read as bytes (as ``haskond replay`` does), a bad byte spoils one line, not the log."""
+    events = [Truth(float(i), 0.0, 0.0, 0.0) for i in range(3)]
+    lines = write_log(events).encode().splitlines(True)
+    lines.insert(2, b'{"t":1.5,"src":"truth","x":\xff}\n')
+    reader = read_session(io.BytesIO(b"".join(lines)), name="run.jsonl")
+    assert list(reader) == events
+    assert reader.stats.corrupt_lines == [3]
+
+
+def test_a_repeated_header_of_the_same_robot_is_skipped_and_counted() -> None:
+    """A writer restarted on the same file appends its own header (another ``created``
+    and ``meta``): the events on both sides are read."""
+    first = write_log([Truth(1.0, 0.0, 0.0, 0.0)], meta={"writer": "a"})
+    second = write_log([Truth(2.0, 1.0, 0.0, 0.0)], meta={"writer": "b", "run": 2})
+    second = second.replace(CREATED, "2026-01-02T04:00:00+00:00")
+    reader, got = read_all(first + second)
+    assert [e.t_s for e in got] == [1.0, 2.0]
+    assert (reader.stats.headers, reader.stats.corrupt) == (1, 0)
+    assert reader.header.meta == {"writer": "a"}
+
+
+def test_a_later_header_of_another_robot_is_a_clear_error() -> None:
+    first = write_log([Truth(1.0, 0.0, 0.0, 0.0)])
+    other = RobotGeometry(4096, 0.05, 0.3, 2.0)
+    buf = io.StringIO()
+    SessionWriter(buf, other, CREATED).write(Truth(2.0, 0.0, 0.0, 0.0))
+    reader = read_session(io.StringIO(first + buf.getvalue()), name="run.jsonl")
+    with pytest.raises(SessionLogError, match=r"run\.jsonl:3: a second header of another robot"):
         list(reader)
 
 
