@@ -1,5 +1,5 @@
-"""``haskond map build | report``: radio maps from KONSENS' MongoDB and their quality
-(docs/map-building.md).
+"""``haskond map build | import | report``: radio maps from KONSENS' MongoDB or a CSV
+survey, and their quality (docs/map-building.md, docs/radio-map.md).
 
 [IO] command line: prints reports.
 """
@@ -15,9 +15,9 @@ from haskond.cli_args import Subparsers, positive_int, unix_time_arg
 def add_parser(sub: Subparsers) -> None:
     m = sub.add_parser(
         "map",
-        help="build radio maps from KONSENS' MongoDB and report on their quality",
-        description="Radio maps: build one from the positioned scans KONSENS stored, or "
-        "report on a map file (docs/map-building.md).",
+        help="build radio maps (from KONSENS' MongoDB or a CSV survey) and report on them",
+        description="Radio maps: build one from the positioned scans KONSENS stored, import "
+        "a CSV survey, or report on a map file (docs/map-building.md, docs/radio-map.md).",
     )
     msub = m.add_subparsers(dest="map_command", required=True, metavar="MAPCOMMAND")
     b = msub.add_parser(
@@ -60,6 +60,24 @@ def add_parser(sub: Subparsers) -> None:
     r.add_argument("--ap", metavar="BSSID", help="AP whose RSS to draw (default: most heard)")
     r.add_argument("--json", action="store_true", help="print the report as one JSON object")
     r.set_defaults(func=_cmd_map_report)
+    i = msub.add_parser(
+        "import",
+        help="turn a CSV survey (x_m,y_m,bssid,rss_dbm[,scan]) into a radio map file",
+        description="Read a CSV survey, one row per reading (columns x_m, y_m, bssid, "
+        "rss_dbm, optionally scan), and write the radio map JSON: one landmark per distinct "
+        "position, per AP the mean, std and detection count (docs/radio-map.md). A bad row "
+        "is an error naming its line.",
+    )
+    i.add_argument("csv", metavar="CSV", help="the survey file (UTF-8, with a header row)")
+    i.add_argument("--out", required=True, metavar="FILE", help="radio map JSON to write")
+    i.add_argument(
+        "--margin",
+        type=float,
+        default=1.0,
+        metavar="M",
+        help="the map area is the landmarks' bounding box grown by M metres (default: %(default)s)",
+    )
+    i.set_defaults(func=_cmd_map_import)
 
 
 def _cmd_map_build(args: argparse.Namespace) -> int:
@@ -88,6 +106,25 @@ def _cmd_map_build(args: argparse.Namespace) -> int:
         f"({s.scans_dropped} scans) under --min-samples {args.min_samples}; skipped "
         f"{s.readings_malformed} malformed readings, {s.readings_repeated} repeated readings, "
         f"{s.messages_malformed_pos} messages with a malformed pos",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _cmd_map_import(args: argparse.Namespace) -> int:
+    from haskond.errors import RadioMapError
+    from haskond.radiomap import RadioMap
+
+    try:
+        radio_map = RadioMap.from_csv(args.csv, margin_m=args.margin)
+        radio_map.save(args.out)
+    except (RadioMapError, OSError) as err:
+        print(f"haskond map import: error: {err}", file=sys.stderr)
+        return 1
+    scans = "unknown" if radio_map.n_scans is None else int(radio_map.n_scans.sum())
+    print(
+        f"haskond map import: {radio_map.n_landmarks} landmarks, {radio_map.n_aps} APs, "
+        f"{scans} scans from {args.csv} to {args.out}",
         file=sys.stderr,
     )
     return 0

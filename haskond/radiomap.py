@@ -22,6 +22,7 @@ import hashlib
 import io
 import json
 import math
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -42,9 +43,35 @@ DEFAULT_MARGIN_M = 1.0
 FloatArray = NDArray[np.float64]
 
 
+_BSSID = re.compile(r"[0-9a-f]{2}(?::[0-9a-f]{2}){5}")
+_BSSID_DASHES = re.compile(r"[0-9a-f]{2}(?:-[0-9a-f]{2}){5}")
+
+
 def normalize_bssid(bssid: str) -> str:
-    """The canonical spelling of a BSSID: stripped, lower-case."""
-    return bssid.strip().lower()
+    """The canonical spelling of a BSSID: stripped, lower-case, ``:``-separated
+    (``AA-BB-CC-DD-EE-FF`` -> ``aa:bb:cc:dd:ee:ff``)."""
+    low = bssid.strip().lower()
+    return low.replace("-", ":") if _BSSID_DASHES.fullmatch(low) else low
+
+
+def is_bssid(text: str) -> bool:
+    """True for a normalised BSSID: six lower-case hex pairs separated by ``:``."""
+    return _BSSID.fullmatch(text) is not None
+
+
+def _check_distinct_positions(pos: FloatArray) -> None:
+    """RadioMapError naming the first two landmarks at the same position (one place is one
+    landmark: its scans belong together, and the nearest-landmark lookup needs it)."""
+    _, first, counts = np.unique(pos, axis=0, return_index=True, return_counts=True)
+    if np.all(counts == 1):
+        return
+    k = int(np.argmax(counts > 1))
+    same = np.flatnonzero(np.all(pos == pos[first[k]], axis=1))
+    x, y = (float(v) for v in pos[same[0]])
+    raise RadioMapError(
+        f"landmarks {same[0]} and {same[1]} are both at ({x:g}, {y:g}) m: one position, "
+        "one landmark (merge their readings)"
+    )
 
 
 class RadioMap:
@@ -64,7 +91,8 @@ class RadioMap:
 
     Raises:
         RadioMapError: naming the problem (shape mismatch, duplicate BSSID, RSS out of
-        range, no landmarks, non-finite positions, landmark outside the bounds, more
+        range, no landmarks, non-finite positions, two landmarks at one position, a BSSID
+        that is not a MAC address, a negative count, landmark outside the bounds, more
         detections than scans).
     """
 
@@ -87,12 +115,19 @@ class RadioMap:
             raise RadioMapError("a radio map needs at least one landmark")
         if not np.all(np.isfinite(pos)):
             raise RadioMapError("landmark positions must be finite numbers")
+        _check_distinct_positions(pos)
         names = tuple(normalize_bssid(str(b)) for b in bssids)
         if len(set(names)) != len(names):
             dupes = sorted({b for b in names if names.count(b) > 1})
             raise RadioMapError(f"duplicate BSSIDs: {', '.join(dupes)}")
         if any(not b for b in names):
             raise RadioMapError("empty BSSID in the radio map")
+        bad = [b for b in names if not is_bssid(b)]
+        if bad:
+            raise RadioMapError(
+                f"BSSID {bad[0]!r} is not a MAC address (aa:bb:cc:dd:ee:ff)"
+                + (f"; {len(bad) - 1} more" if len(bad) > 1 else "")
+            )
         values = _as_float_array(rss, "rss")
         if values.shape != (n_landmarks, len(names)):
             raise RadioMapError(
@@ -452,24 +487,37 @@ class RadioMap:
         if reader.fieldnames is None or not need <= set(reader.fieldnames):
             raise RadioMapError(f"CSV radio map needs the columns {sorted(need)}")
         by_scan = "scan" in reader.fieldnames
-        rows: list[tuple[float, float, str, float, str]] = []
-        for lineno, row in enumerate(reader, start=2):
-            try:
-                rows.append(
-                    (
-                        float(row["x_m"]),
-                        float(row["y_m"]),
-                        normalize_bssid(row["bssid"] or ""),
-                        float(row["rss_dbm"]),
-                        (row["scan"] or "").strip() if by_scan else str(lineno),
-                    )
+        fieldnames = list(reader.fieldnames)
+        columns = [*sorted(need), *(["scan"] if by_scan else [])]
+        rows: list[tuple[float, float, str, float, str, int]] = []
+        for row in reader:
+            lineno = reader.line_num  # the row's last line: quoted fields may span lines
+            missing = [k for k in columns if row.get(k) is None]
+            if missing:
+                raise RadioMapError(
+                    f"CSV line {lineno}: too few fields: {len(fieldnames) - len(missing)} of "
+                    f"{len(fieldnames)}, no {', '.join(missing)}"
                 )
-            except (TypeError, ValueError) as err:
-                raise RadioMapError(f"CSV line {lineno}: {err}") from err
-            if not rows[-1][2]:
+            x_m = _csv_number(row["x_m"], "x_m", lineno)
+            y_m = _csv_number(row["y_m"], "y_m", lineno)
+            rss_dbm = _csv_number(row["rss_dbm"], "rss_dbm", lineno)
+            bssid = normalize_bssid(row["bssid"])
+            if not bssid:
                 raise RadioMapError(f"CSV line {lineno}: empty bssid")
-            if not rows[-1][4]:
+            if not is_bssid(bssid):
+                raise RadioMapError(
+                    f"CSV line {lineno}: bssid {row['bssid']!r} is not a MAC address "
+                    "(aa:bb:cc:dd:ee:ff)"
+                )
+            if not RSS_MIN_DBM <= rss_dbm <= RSS_MAX_DBM:
+                raise RadioMapError(
+                    f"CSV line {lineno}: rss_dbm {rss_dbm:g} is outside "
+                    f"{RSS_MIN_DBM:g}..{RSS_MAX_DBM:g} dBm"
+                )
+            scan = row["scan"].strip() if by_scan else str(lineno)
+            if not scan:
                 raise RadioMapError(f"CSV line {lineno}: empty scan")
+            rows.append((x_m, y_m, bssid, rss_dbm, scan, lineno))
         if not rows:
             raise RadioMapError("CSV radio map has no rows")
         names = sorted({r[2] for r in rows})
@@ -482,7 +530,7 @@ class RadioMap:
             i = scan_row[(r[0], r[1], r[4])]
             if not np.isnan(sample[i, col[r[2]]]):
                 raise RadioMapError(
-                    f"CSV: AP {r[2]} read twice in scan {r[4]!r} at ({r[0]}, {r[1]})"
+                    f"CSV line {r[5]}: AP {r[2]} read twice in scan {r[4]!r} at ({r[0]}, {r[1]})"
                 )
             sample[i, col[r[2]]] = r[3]
         where = np.array([(k[0], k[1]) for k in scan_row], dtype=np.float64)
@@ -688,6 +736,17 @@ def _same(a: NDArray[Any] | None, b: NDArray[Any] | None) -> bool:
 
 def _nan_to_none(row: Iterable[float]) -> list[float | None]:
     return [None if math.isnan(v) else float(v) for v in row]
+
+
+def _csv_number(text: str, column: str, lineno: int) -> float:
+    """A finite number of a CSV field; RadioMapError naming the line and the column."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise RadioMapError(f"CSV line {lineno}: {column}: {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise RadioMapError(f"CSV line {lineno}: {column}: {text!r} is not a finite number")
+    return value
 
 
 def _none_to_nan(row: Any, n: int, what: str) -> list[float]:

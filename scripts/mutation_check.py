@@ -193,6 +193,15 @@ MUTATIONS = (
         "the recovery trigger learns an outlying gap at full weight (a lost spell becomes normal)",
         (*RECOVERY_TESTS, *FILTER_TESTS),
     ),
+    # --- cli ---
+    Mutation(
+        "radiomap-negative-count-accepted",
+        "haskond/radiomap.py",
+        r"or np\.any\(c < 0\) ",
+        "",
+        "RadioMap accepts negative detection counts",
+        ("tests/test_radiomap.py",),
+    ),
 )
 
 
