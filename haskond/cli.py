@@ -13,7 +13,8 @@ import argparse
 import logging
 import sys
 
-from haskond import __version__, cli_config, cli_listen, cli_map, cli_record, cli_replay, cli_run
+from haskond import cli_config, cli_listen, cli_map, cli_record, cli_replay, cli_run
+from haskond.cli_args import add_common_flags, log_level
 
 FAMILIES = (cli_replay, cli_record, cli_run, cli_listen, cli_config, cli_map)
 """The command families, in the order ``haskond --help`` lists them."""
@@ -24,8 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="haskond", description="RFKON robot positioning: the haskond command line."
     )
-    p.add_argument("--version", action="version", version=f"haskond {__version__}")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    add_common_flags(p, "haskond")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for family in FAMILIES:
         family.add_parser(sub)
@@ -35,9 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``haskond`` console script; returns the exit status."""
     args = build_parser().parse_args(argv)
-    level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(
-        level=level,
+        level=log_level(args) or logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )

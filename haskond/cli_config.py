@@ -17,7 +17,11 @@ if TYPE_CHECKING:
 
 
 def add_parser(sub: Subparsers) -> None:
-    r = sub.add_parser("config", help="configuration tools")
+    r = sub.add_parser(
+        "config",
+        help="configuration tools",
+        description="Configuration tools for haskond run (docs/config.md).",
+    )
     csub = r.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     c = csub.add_parser(
         "check",

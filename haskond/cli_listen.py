@@ -19,17 +19,39 @@ def add_parser(sub: Subparsers) -> None:
         description="Subscribe to rfkon/<robot>/pose and /status and print one line per "
         "message (docs/mqtt.md).",
     )
-    r.add_argument("--mqtt", required=True, metavar="URL", help="mqtt://[user@]host[:port]")
+    r.add_argument(
+        "--mqtt",
+        required=True,
+        metavar="URL",
+        help="broker, mqtt://[user@]host[:port] or mqtts://...",
+    )
     r.add_argument(
         "--robot",
         default="+",
         metavar="ID",
         help="robot id, or '+' for every robot (default: %(default)s)",
     )
-    r.add_argument("--json", action="store_true", help="print the messages as JSON lines")
-    r.add_argument("--count", type=positive_int, metavar="N", help="exit after N poses")
-    r.add_argument("--password-file", metavar="FILE", help="broker password (first line)")
-    r.add_argument("--ca-file", metavar="FILE", help="CA bundle for mqtts://")
+    r.add_argument(
+        "--json",
+        action="store_true",
+        help="print the messages as JSON lines (default: one readable line each)",
+    )
+    r.add_argument(
+        "--count",
+        type=positive_int,
+        metavar="N",
+        help="exit after N poses (default: until SIGINT/SIGTERM)",
+    )
+    r.add_argument(
+        "--password-file",
+        metavar="FILE",
+        help="broker password, its first line (default: none, no password)",
+    )
+    r.add_argument(
+        "--ca-file",
+        metavar="FILE",
+        help="CA bundle for mqtts:// (default: the system's)",
+    )
     r.set_defaults(func=run)
 
 

@@ -29,23 +29,31 @@ def add_parser(sub: Subparsers) -> None:
     )
     b.add_argument("--mongo", required=True, metavar="URI", help="MongoDB URI")
     # defaults resolved when the command runs: no numpy/pymongo import for other commands
-    b.add_argument("--db", metavar="NAME", help="database (default rfkon)")
-    b.add_argument("--collection", metavar="NAME", help="collection (default RFKON_MB_WiFi)")
+    b.add_argument("--db", metavar="NAME", help="database (default: rfkon)")
+    b.add_argument("--collection", metavar="NAME", help="collection (default: RFKON_MB_WiFi)")
     b.add_argument(
         "--since",
         type=unix_time_arg,
         metavar="T",
-        help="only scans with node time t >= T (Unix seconds or ISO 8601; UTC if no zone)",
+        help="only scans with node time t >= T (Unix seconds or ISO 8601; UTC if no zone; "
+        "default: all)",
     )
     b.add_argument(
         "--min-samples",
         type=positive_int,
         default=1,
         metavar="K",
-        help="drop landmarks with fewer than K scans (default 1: keep all)",
+        help="drop landmarks with fewer than K scans (default: %(default)s, keep all)",
     )
-    b.add_argument("--floor", type=int, metavar="F", help="only scans on this floor")
-    b.add_argument("--map", dest="map_id", metavar="ID", help="only scans with this map id")
+    b.add_argument(
+        "--floor", type=int, metavar="F", help="only scans on this floor (default: all floors)"
+    )
+    b.add_argument(
+        "--map",
+        dest="map_id",
+        metavar="ID",
+        help="only scans with this map id (default: all maps)",
+    )
     b.add_argument("--out", required=True, metavar="FILE", help="radio map JSON to write")
     b.set_defaults(func=_cmd_map_build)
     r = msub.add_parser(
@@ -56,9 +64,15 @@ def add_parser(sub: Subparsers) -> None:
         "(needs matplotlib: pip install 'rfkon[plot]').",
     )
     r.add_argument("map", metavar="MAP", help="radio map JSON file")
-    r.add_argument("--png", metavar="FILE", help="also draw the map to this PNG file")
+    r.add_argument(
+        "--png", metavar="FILE", help="also draw the map to this PNG file (default: none)"
+    )
     r.add_argument("--ap", metavar="BSSID", help="AP whose RSS to draw (default: most heard)")
-    r.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    r.add_argument(
+        "--json",
+        action="store_true",
+        help="print the report as one JSON object (default: readable text)",
+    )
     r.set_defaults(func=_cmd_map_report)
     i = msub.add_parser(
         "import",

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from haskond.cli_args import Subparsers
+from haskond.cli_args import Subparsers, positive_float, positive_int
 
 
 def add_parser(sub: Subparsers) -> None:
@@ -25,16 +25,53 @@ def add_parser(sub: Subparsers) -> None:
     r.add_argument(
         "--serial", required=True, metavar="PORT", help="DSK port (path or pyserial URL)"
     )
-    r.add_argument("--baud", type=int, default=115200, help="baud rate, 8N1 (default 115200)")
-    r.add_argument("--iface", help="WiFi interface to scan with iw (no scans without it)")
-    r.add_argument("--scan-interval", type=float, default=5.0, metavar="S", help="seconds")
-    r.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    r.add_argument("--note", default="", help="free-form note stored in the header")
+    r.add_argument(
+        "--baud", type=positive_int, default=115200, help="baud rate, 8N1 (default: %(default)s)"
+    )
+    r.add_argument("--iface", help="WiFi interface to scan with iw (default: none, no scans)")
+    r.add_argument(
+        "--scan-interval",
+        type=positive_float,
+        default=5.0,
+        metavar="S",
+        help="seconds between iw scans (default: %(default)s)",
+    )
+    r.add_argument(
+        "--duration",
+        type=positive_float,
+        metavar="S",
+        help="stop after S seconds (default: until SIGINT/SIGTERM)",
+    )
+    r.add_argument("--note", default="", help="free-form note stored in the header (default: none)")
     g = r.add_argument_group("robot geometry (stored in the header)")
-    g.add_argument("--ticks-per-rev", type=int, default=geo.ticks_per_rev, metavar="N")
-    g.add_argument("--wheel-radius", type=float, default=geo.wheel_radius_m, metavar="M")
-    g.add_argument("--wheel-base", type=float, default=geo.wheel_base_m, metavar="M")
-    g.add_argument("--max-wheel-speed", type=float, default=geo.max_wheel_speed_mps, metavar="M/S")
+    g.add_argument(
+        "--ticks-per-rev",
+        type=positive_int,
+        default=geo.ticks_per_rev,
+        metavar="N",
+        help="encoder ticks per wheel revolution (default: %(default)s)",
+    )
+    g.add_argument(
+        "--wheel-radius",
+        type=positive_float,
+        default=geo.wheel_radius_m,
+        metavar="M",
+        help="wheel radius, metres (default: %(default)s)",
+    )
+    g.add_argument(
+        "--wheel-base",
+        type=positive_float,
+        default=geo.wheel_base_m,
+        metavar="M",
+        help="distance between the wheels, metres (default: %(default)s)",
+    )
+    g.add_argument(
+        "--max-wheel-speed",
+        type=positive_float,
+        default=geo.max_wheel_speed_mps,
+        metavar="M/S",
+        help="fastest plausible wheel speed, m/s (default: %(default)s)",
+    )
     r.add_argument("-o", "--output", required=True, metavar="FILE", help="session log to write")
     r.set_defaults(func=run)
 

@@ -36,14 +36,15 @@ def add_parser(sub: Subparsers) -> None:
         metavar="MAP",
         help="a radio map the log's map swaps may name (by content hash; repeatable). A "
         "swap whose map is neither one of these, --map, nor the file it was loaded from is "
-        "counted as unresolved and the current map kept",
+        "counted as unresolved and the current map kept (default: none)",
     )
     r.add_argument(
         "--particles",
         type=positive_int,
         default=None,
         metavar="N",
-        help="default: the log's header for a log of `haskond run`, else 1000",
+        help="particles of the filter (default: the log's header for a log of `haskond "
+        "run`, else 1000)",
     )
     r.add_argument(
         "--seed",
@@ -61,7 +62,10 @@ def add_parser(sub: Subparsers) -> None:
         "where no flag sets them, so the replay is the live run (default on)",
     )
     r.add_argument(
-        "--out", default="-", metavar="FILE", help="pose JSON lines to FILE, '-' = stdout"
+        "--out",
+        default="-",
+        metavar="FILE",
+        help="pose JSON lines to FILE, '-' = stdout (default: %(default)s)",
     )
     r.add_argument(
         "--speed",
@@ -73,7 +77,8 @@ def add_parser(sub: Subparsers) -> None:
     r.add_argument(
         "--summary",
         action="store_true",
-        help="print the summary on stdout (when --out is a file) instead of stderr",
+        help="print the summary on stdout instead of stderr when --out is a file (with "
+        "--out - it stays on stderr; default: off)",
     )
     r.add_argument(
         "--lag-compensation",

@@ -1,0 +1,81 @@
+"""The ``haskond`` command line as a whole: help, version, logging flags, error paths."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+from haskond import __version__
+from haskond.cli import build_parser
+from haskond.cli_args import log_level
+from haskond.cli_run import _run_overrides
+
+NO_HELP_NEEDED = (argparse._HelpAction, argparse._VersionAction, argparse._SubParsersAction)
+
+
+def _parsers(
+    parser: argparse.ArgumentParser, name: str = "haskond"
+) -> Iterator[tuple[str, argparse.ArgumentParser]]:
+    yield name, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub_name, sub in action.choices.items():
+                yield from _parsers(sub, f"{name} {sub_name}")
+
+
+def _options() -> list[tuple[str, argparse.Action]]:
+    return [
+        (f"{name} {'/'.join(a.option_strings) or a.dest}", a)
+        for name, parser in _parsers(build_parser())
+        for a in parser._actions
+        if not isinstance(a, NO_HELP_NEEDED)
+    ]
+
+
+OPTIONS = _options()
+
+
+@pytest.mark.parametrize(("where", "action"), OPTIONS, ids=[w for w, _ in OPTIONS])
+def test_every_option_has_help_with_its_default(where: str, action: argparse.Action) -> None:
+    """Before: ``--floor``, ``--ticks-per-rev``, ... had no help text, others no default."""
+    assert action.help and action.help.strip(), f"{where}: no help text"
+    if action.option_strings and not action.required:
+        assert "default" in action.help, f"{where}: the help does not say the default"
+
+
+def test_every_subcommand_has_a_description() -> None:
+    for name, parser in _parsers(build_parser()):
+        assert parser.description, f"{name}: no description"
+        assert "the only module" not in parser.description  # no code comment as help
+
+
+def test_help_version_and_log_flags(run_haskond: Any) -> None:
+    top = run_haskond("--help")
+    assert top.returncode == 0 and "--log-level" in top.stdout and "--verbose" in top.stdout
+    assert "the only module" not in top.stdout
+    version = run_haskond("--version")
+    assert version.returncode == 0 and version.stdout.strip() == f"haskond {__version__}"
+    bad = run_haskond("--log-level", "loud", "config", "check", "x.toml")
+    assert bad.returncode == 2 and "invalid choice: 'loud'" in bad.stderr
+
+
+@pytest.mark.parametrize(
+    ("flags", "level", "run_level"),
+    [
+        ([], None, None),
+        (["--log-level", "error"], logging.ERROR, "error"),
+        (["-v"], logging.DEBUG, "debug"),
+        (["-vv"], logging.DEBUG, "debug"),  # the old spelling still works
+        (["--verbose", "--log-level", "warning"], logging.DEBUG, "debug"),
+    ],
+)
+def test_log_flags_set_the_level(flags: list[str], level: int | None, run_level: str) -> None:
+    """One convention: ``--log-level`` or ``-v`` (= debug), top level; for ``run`` they
+    override the config's ``log.level``."""
+    args = build_parser().parse_args([*flags, "run", "--map", "m.json"])
+    assert log_level(args) == level
+    assert _run_overrides(args)["log.level"] == run_level
