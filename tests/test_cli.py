@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -14,6 +15,7 @@ from haskond.cli import build_parser
 from haskond.cli_args import log_level
 from haskond.cli_run import _run_overrides
 
+ROOT = Path(__file__).resolve().parent.parent
 NO_HELP_NEEDED = (argparse._HelpAction, argparse._VersionAction, argparse._SubParsersAction)
 
 
@@ -79,3 +81,26 @@ def test_log_flags_set_the_level(flags: list[str], level: int | None, run_level:
     args = build_parser().parse_args([*flags, "run", "--map", "m.json"])
     assert log_level(args) == level
     assert _run_overrides(args)["log.level"] == run_level
+
+
+def test_readme_python_snippet_runs_and_its_scan_is_used(monkeypatch: pytest.MonkeyPatch) -> None:
+    """README's "Using the filter" block, run as written from the repository root. Before:
+    its BSSIDs were not in any bundled map, so ``update()`` quietly returned False."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = text[text.index("## Using the filter") :]
+    code = section[section.index("```python\n") + len("```python\n") :]
+    code = code[: code.index("```")]
+    monkeypatch.chdir(ROOT)
+    scope: dict[str, Any] = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert scope["used"] is True
+    assert scope["pose"].n_particles == 1000
+
+
+def test_docs_point_at_nothing_outside_the_repository() -> None:
+    """README, tests/README.md and docs/ pointed at ../shared/DESIGN.md, not in a clone."""
+    for path in [ROOT / "README.md", ROOT / "tests" / "README.md", *(ROOT / "docs").glob("*.md")]:
+        if path.name == "helpers-contract.md":
+            continue  # the internal API list (not this part's file) names the design notes
+        text = path.read_text(encoding="utf-8")
+        assert "../shared" not in text and "DESIGN.md" not in text, path
