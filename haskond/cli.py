@@ -40,5 +40,9 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-    result: int = args.func(args)
+    try:
+        result: int = args.func(args)
+    except KeyboardInterrupt:  # Ctrl-C in a long replay or map build: no traceback
+        print(f"haskond {args.command}: interrupted", file=sys.stderr)
+        return 130
     return result

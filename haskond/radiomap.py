@@ -378,7 +378,7 @@ class RadioMap:
                     if isinstance(lm["n_scans"], bool) or not isinstance(lm["n_scans"], int):
                         raise TypeError(f"n_scans must be a whole number, got {lm['n_scans']!r}")
                     scans.append(lm["n_scans"])
-            except (KeyError, TypeError, ValueError) as err:
+            except (KeyError, TypeError, ValueError, OverflowError) as err:
                 raise RadioMapError(f"landmark {i} is malformed: {err}") from err
         if not all(isinstance(b, str) for b in doc["bssids"]):
             raise RadioMapError("bssids must be strings")
@@ -402,10 +402,12 @@ class RadioMap:
         """Read a JSON radio map. Raises :class:`RadioMapError` for a malformed file."""
         try:
             doc = json.loads(Path(path).read_text(encoding="utf-8"))
-        except json.JSONDecodeError as err:
-            raise RadioMapError(f"{path}: not valid JSON: {err}") from err
         except (OSError, UnicodeDecodeError) as err:
             raise RadioMapError(f"{path}: cannot read: {err}") from err
+        except RecursionError:
+            raise RadioMapError(f"{path}: not valid JSON: nested too deeply") from None
+        except ValueError as err:  # JSONDecodeError, or an integer of over 4300 digits
+            raise RadioMapError(f"{path}: not valid JSON: {err}") from err
         try:
             return cls.from_dict(doc)
         except RadioMapError as err:

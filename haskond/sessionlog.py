@@ -73,8 +73,15 @@ rest are only counted."""
 
 
 def _finite(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise SessionLogError(f"{name} must be a finite number, got {value!r}")
+    if isinstance(value, int) and not isinstance(value, bool):
+        try:
+            return float(value)
+        except OverflowError:  # beyond the float range (1.8e308)
+            raise SessionLogError(
+                f"{name} must be a finite number, got a too large integer"
+            ) from None
+    if not isinstance(value, float) or not math.isfinite(value):
+        raise SessionLogError(f"{name} must be a finite number, got {repr(value)[:40]}")
     return float(value)
 
 
@@ -103,6 +110,8 @@ def decode_header(line: str | bytes) -> SessionHeader:
     """Parse and validate a header line; ``SessionLogError`` says what is wrong."""
     try:
         obj = json.loads(line)
+    except RecursionError:
+        raise SessionLogError("header is not JSON: nested too deeply") from None
     except ValueError as err:
         raise SessionLogError(f"header is not JSON: {err}") from err
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
@@ -185,6 +194,8 @@ def decode_line(line: str | bytes) -> Event:
     """
     try:
         obj = json.loads(line)
+    except RecursionError:
+        raise SessionLogError("not JSON: nested too deeply") from None
     except ValueError as err:
         raise SessionLogError(f"not JSON: {err}") from err
     if not isinstance(obj, dict):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 from collections.abc import Iterator
 from pathlib import Path
@@ -104,3 +105,52 @@ def test_docs_point_at_nothing_outside_the_repository() -> None:
             continue  # the internal API list (not this part's file) names the design notes
         text = path.read_text(encoding="utf-8")
         assert "../shared" not in text and "DESIGN.md" not in text, path
+
+
+MAP = ROOT / "tests" / "data" / "maps" / "paper_synthetic.json"
+LOG = ROOT / "tests" / "data" / "sessions" / "demo.jsonl"
+
+
+def _files(tmp: Path) -> dict[str, Path]:
+    deep = tmp / "deep.json"
+    deep.write_text("[" * 100_000)
+    doc = json.loads(MAP.read_text(encoding="utf-8"))
+    doc["landmarks"][0]["x"] = 10**400
+    huge = tmp / "huge.json"
+    huge.write_text(json.dumps(doc))
+    latin = tmp / "latin.csv"
+    latin.write_bytes(b"x_m,y_m,bssid,rss_dbm\n0,0,\xff,-40\n")
+    return {"deep": deep, "huge": huge, "latin": latin}
+
+
+@pytest.mark.parametrize(
+    ("argv", "code", "needle"),
+    [
+        (["map", "report", "{deep}"], 1, "deep.json: not valid JSON: nested too deeply"),
+        (["map", "report", "{huge}"], 1, "huge.json: landmark 0 is malformed"),
+        (["map", "import", "{tmp}/none.csv", "--out", "{tmp}/m.json"], 1, "none.csv: cannot read"),
+        (["map", "import", "{latin}", "--out", "{tmp}/m.json"], 1, "latin.csv: cannot read"),
+        (["map", "import", str(LOG), "--out", "{tmp}/m.json"], 1, "needs the columns"),
+        (["config", "check", "{tmp}"], 2, "Is a directory"),
+        (["replay", "{tmp}", "--map", str(MAP)], 1, "Is a directory"),
+        (["replay", str(LOG), "--map", "{deep}"], 1, "nested too deeply"),
+        (["replay", str(LOG), "--map", str(MAP), "--out", "{tmp}/no/p.jsonl"], 1, "No such file"),
+        (["record", "--serial", "/dev/null", "--baud", "0", "-o", "x"], 2, "must be >= 1: 0"),
+        (["record", "--serial", "x", "--wheel-base", "nan", "-o", "x"], 2, "must be > 0"),
+        (["listen", "--mqtt", "mqtt://h", "--password-file", "{tmp}/nope"], 2, "cannot read"),
+        (["listen", "--mqtt", "http://h"], 2, "--mqtt: 'http://h' is not mqtt://"),
+        ([], 2, "the following arguments are required: COMMAND"),
+    ],
+)
+def test_error_paths_are_one_line_without_a_traceback(
+    run_haskond: Any, tmp_path: Path, argv: list[str], code: int, needle: str
+) -> None:
+    """Before: deeply nested JSON and huge numbers in a map gave a RecursionError /
+    OverflowError traceback."""
+    files = {k: str(v) for k, v in _files(tmp_path).items()}
+    proc = run_haskond(*(a.format(tmp=tmp_path, **files) for a in argv), timeout_s=60)
+    assert proc.returncode == code, proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert needle in last, proc.stderr
+    if code == 1:  # the command's own error: exactly one line
+        assert proc.stderr.count("\n") == 1 and last.startswith("haskond "), proc.stderr

@@ -515,8 +515,14 @@ def _replay_cli(run_haskond: Any, log: Path, *extra: str) -> Any:
 
 @pytest.mark.parametrize(
     "bad_line",
-    [b'{"t": "soon", "src": "dsk"}\n', b"\xff\xfe not UTF-8\n", b'{"t": 5000.1, "src\n'],
-    ids=["bad-record", "not-utf8", "cut-short"],
+    [
+        b'{"t": "soon", "src": "dsk"}\n',
+        b"\xff\xfe not UTF-8\n",
+        b'{"t": 5000.1, "src\n',
+        b"[" * 100_000 + b"\n",  # RecursionError in json.loads
+        b'{"t": 1' + b"0" * 400 + b', "src": "truth", "x": 0, "y": 0, "theta": 0}\n',
+    ],
+    ids=["bad-record", "not-utf8", "cut-short", "nested-deep", "huge-time"],
 )
 def test_cli_corrupt_middle_line_is_skipped_and_counted(
     run_haskond: Any, short_log: Path, tmp_path: Path, bad_line: bytes
