@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_listen(sub)
     _add_config(sub)
     _add_map_parser(sub)
+    from haskond.view.cli import add_parser as add_view_parser
+
+    add_view_parser(sub)
     return p
 
 
@@ -201,6 +204,9 @@ def _add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         help="skip readings and scans already used (filter.skip_stale; default: the "
         "header's, else on)",
     )
+    from haskond.view.cli import add_replay_flags
+
+    add_replay_flags(r)  # --view, --listen ..., --bag (docs/view.md)
     r.set_defaults(func=_cmd_replay)
 
 
@@ -212,6 +218,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from haskond.errors import RadioMapError, SessionLogError
     from haskond.radiomap import RadioMap
     from haskond.sessionlog import pace, read_session
+    from haskond.view.cli import ViewSetupError, replay_outputs
 
     started = time.monotonic()
     records: list[PoseRecord] = []
@@ -238,12 +245,15 @@ def _cmd_replay(args: argparse.Namespace) -> int:
                 )
             except (TypeError, ValueError) as err:
                 raise SessionLogError(f"{args.log}: header meta: {err}") from err
+            viewers = replay_outputs(args, radio_map)
             events = pace(session, args.speed, sleep=time.sleep, clock=time.monotonic)
             for rec in localizer.run(events):
                 out.write(rec.to_json() + "\n")
                 records.append(rec)
+                if viewers is not None:
+                    viewers.add(rec, localizer)
             out.flush()
-    except (RadioMapError, SessionLogError, OSError, UnicodeDecodeError) as err:
+    except (RadioMapError, SessionLogError, ViewSetupError, OSError, UnicodeDecodeError) as err:
         # one line: the message names the file (and line) and what is wrong
         print(f"haskond replay: error: {err}", file=sys.stderr)
         return 1
@@ -254,7 +264,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     options = "the header's filter options" if settings["filter_options"] else "default options"
     text += f"\n  settings: {settings['n_particles']} particles, seed {settings['seed']}, {options}"
     print(text, file=dest)
-    return 0
+    return 0 if viewers is None else viewers.finish(args.log)
 
 
 def _replay_settings(args: argparse.Namespace, meta: dict[str, Any]) -> dict[str, Any]:

@@ -1,0 +1,423 @@
+"""The view's web server: MQTT in (paho via :class:`haskond.mqtt.MqttLink`), Server-Sent
+Events out, the page's static files from the package.
+
+[IO] Threads: paho's network thread only enqueues (bounded inbox); one pump thread turns
+messages into page events (:class:`haskond.view.state.ViewState`, under one lock) and puts
+the encoded bytes into every client's bounded queue without ever blocking; one thread per
+HTTP connection (``ThreadingHTTPServer``) writes its client's queue to its socket. A client
+whose queue is full (it reads too slowly) is dropped, so the publisher side never waits
+for a browser. Keep-alive ``stats`` events go out every :data:`TICK_S`.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import hmac
+import json
+import logging
+import queue
+import socket
+import ssl
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from haskond.view.state import (
+    MAX_PAYLOAD_BYTES,
+    PageEvent,
+    PoseFix,
+    ViewState,
+    encode_event,
+    parse_initialpose_request,
+)
+
+log = logging.getLogger(__name__)
+
+TICK_S = 2.0
+"""A ``stats`` event at least this often: the page's sign of life (stale after 3 ticks)."""
+CLIENT_QUEUE = 256
+"""Events waiting for one client at most; beyond that the client is dropped."""
+INBOX = 10_000
+"""MQTT messages waiting for the pump at most (paho's thread drops the newest beyond)."""
+SEND_BUFFER_BYTES = 64 * 1024
+"""Kernel send buffer of an event stream: a stalled browser holds this much, not megabytes."""
+WRITE_TIMEOUT_S = 10.0
+RETRY_MS = 1000
+STATIC = {
+    "/": ("index.html", "text/html; charset=utf-8"),
+    "/index.html": ("index.html", "text/html; charset=utf-8"),
+    "/view.js": ("view.js", "text/javascript; charset=utf-8"),
+    "/view.css": ("view.css", "text/css; charset=utf-8"),
+}
+IMAGE_TYPES = {
+    ".png": "image/png",
+    ".jpg": "image/jpeg",
+    ".jpeg": "image/jpeg",
+    ".svg": "image/svg+xml",
+    ".webp": "image/webp",
+}
+
+
+def static_files() -> dict[str, bytes]:
+    """The page's files, read from the package data (``haskond/view/static``)."""
+    root = resources.files("haskond.view") / "static"
+    return {name: (root / name).read_bytes() for name, _ in set(STATIC.values())}
+
+
+class _Client:
+    __slots__ = ("dropped", "q")
+
+    def __init__(self, maxsize: int) -> None:
+        self.q: queue.Queue[bytes | None] = queue.Queue(maxsize)
+        self.dropped = False
+
+
+@dataclass(slots=True)
+class HubStats:
+    """Server-side counters (besides :meth:`ViewState.stats`)."""
+
+    clients_total: int = 0
+    clients_dropped: int = 0  # too slow: their queue overflowed
+    inbox_dropped: int = 0  # MQTT messages lost to a full inbox
+    initialposes_sent: int = 0
+    initialposes_refused: int = 0
+    events: int = 0
+
+
+class Hub:
+    """The view state, the connected clients and the fan-out (thread-safe)."""
+
+    def __init__(self, state: ViewState, client_queue: int = CLIENT_QUEUE) -> None:
+        self.state = state
+        self.client_queue = client_queue
+        self.stats = HubStats()
+        self.lock = threading.Lock()
+        self._clients: list[_Client] = []
+        self.extra: Callable[[], dict[str, Any]] = dict
+
+    def connect(self) -> tuple[_Client, bytes]:
+        """A new client and its first bytes (the snapshot), atomically: no event is missed
+        or sent twice between the two."""
+        c = _Client(self.client_queue)
+        with self.lock:
+            snap = self.state.snapshot()
+            snap[1]["stats"] = self._stats_locked()
+            first = f"retry: {RETRY_MS}\n\n".encode() + encode_event(snap)
+            self._clients.append(c)
+            self.stats.clients_total += 1
+        return c, first
+
+    def disconnect(self, c: _Client) -> None:
+        with self.lock, contextlib.suppress(ValueError):
+            self._clients.remove(c)
+
+    @property
+    def n_clients(self) -> int:
+        with self.lock:
+            return len(self._clients)
+
+    def _broadcast_locked(self, events: list[PageEvent]) -> None:
+        if not events:
+            return
+        data = b"".join(encode_event(e) for e in events)
+        self.stats.events += len(events)
+        for c in list(self._clients):
+            try:
+                c.q.put_nowait(data)
+            except queue.Full:
+                c.dropped = True
+                self._clients.remove(c)
+                self.stats.clients_dropped += 1
+                log.warning("view: a client too slow to keep up was dropped")
+
+    def _stats_locked(self) -> dict[str, Any]:
+        s = self.state.stats()
+        s.update(
+            clients=len(self._clients),
+            clients_total=self.stats.clients_total,
+            clients_dropped=self.stats.clients_dropped,
+            inbox_dropped=self.stats.inbox_dropped,
+            initialposes_sent=self.stats.initialposes_sent,
+            initialposes_refused=self.stats.initialposes_refused,
+        )
+        s.update(self.extra())
+        return s
+
+    def stats_dict(self) -> dict[str, Any]:
+        with self.lock:
+            return self._stats_locked()
+
+    def ingest(self, topic: str, payload: bytes, now_s: float) -> bool:
+        """One MQTT message; returns whether the counters changed without a page event
+        being sent (a malformed message: the caller sends ``stats`` soon)."""
+        with self.lock:
+            events = self.state.ingest(topic, payload, now_s)
+            shown = [e for e in events if e[0] != "stats"]
+            self._broadcast_locked(shown)
+            return len(shown) != len(events)
+
+    def add_pose(self, robot: str, fix: PoseFix, now_s: float) -> None:
+        """A pose that does not come over MQTT (``haskond replay --view``)."""
+        with self.lock:
+            self._broadcast_locked(self.state.add_pose(robot, fix, now_s))
+
+    def send_stats(self) -> None:
+        with self.lock:
+            self._broadcast_locked([("stats", self._stats_locked())])
+
+    def close_all(self) -> None:
+        with self.lock:
+            for c in self._clients:
+                with contextlib.suppress(queue.Full):
+                    c.q.put_nowait(None)
+            self._clients.clear()
+
+
+@dataclass(slots=True)
+class ViewSettings:
+    """How the server listens and what it shows."""
+
+    host: str = "127.0.0.1"
+    port: int = 8080
+    password: str | None = None  # HTTP Basic, any user name; None: no authentication
+    tls_cert: str = ""
+    tls_key: str = ""
+    allow_initialpose: bool = False
+    map_layer: dict[str, Any] = field(default_factory=dict)
+    floorplan_file: str = ""  # the image /floorplan serves
+    client_queue: int = CLIENT_QUEUE
+
+
+class ViewServer:
+    """``haskond view``: start, then :meth:`serve` (blocks) or use from a test in a thread.
+
+    ``link``: an :class:`haskond.mqtt.MqttLink` whose ``on_message`` is :meth:`on_mqtt`
+    (None for a replay fed through :meth:`Hub.add_pose`).
+    """
+
+    def __init__(self, settings: ViewSettings, state: ViewState, link: Any = None) -> None:
+        self.settings = settings
+        self.hub = Hub(state, settings.client_queue)
+        self.link = link
+        self.hub.extra = self._extra
+        self._inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue(INBOX)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._files = static_files()
+        self._map_json = json.dumps(settings.map_layer, separators=(",", ":")).encode()
+        self._floorplan = b""
+        if settings.floorplan_file:
+            self._floorplan = Path(settings.floorplan_file).read_bytes()
+        handler = type("ViewHandler", (_Handler,), {"view": self})
+        self.httpd = ThreadingHTTPServer((settings.host, settings.port), handler)
+        self.httpd.daemon_threads = True
+        if settings.tls_cert:
+            ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+            ctx.load_cert_chain(settings.tls_cert, settings.tls_key or None)
+            # the handshake runs in the connection's thread, not in the accepting one
+            self.httpd.socket = ctx.wrap_socket(
+                self.httpd.socket, server_side=True, do_handshake_on_connect=False
+            )
+
+    @property
+    def url(self) -> str:
+        host, port = self.httpd.server_address[:2]
+        scheme = "https" if self.settings.tls_cert else "http"
+        shown = f"[{host}]" if ":" in str(host) else host
+        return f"{scheme}://{shown}:{port}/"
+
+    def _extra(self) -> dict[str, Any]:
+        mqtt = None if self.link is None else bool(self.link.connected)
+        return {"mqtt_connected": mqtt, "allow_initialpose": self.settings.allow_initialpose}
+
+    # -- MQTT (paho's thread: enqueue only) --------------------------------------------------
+
+    def on_mqtt(self, topic: str, payload: bytes) -> None:
+        try:
+            self._inbox.put_nowait((topic, payload, time.monotonic()))
+        except queue.Full:
+            self.hub.stats.inbox_dropped += 1
+
+    def _pump(self) -> None:
+        next_tick = time.monotonic() + TICK_S
+        dirty = False
+        was_connected: bool | None = None
+        while not self._stop.is_set():
+            if self.link is not None:
+                self.link.service()
+                if self.link.connected != was_connected:
+                    was_connected = self.link.connected
+                    dirty = True
+            now = time.monotonic()
+            try:
+                topic, payload, t = self._inbox.get(timeout=max(0.0, min(0.2, next_tick - now)))
+            except queue.Empty:
+                pass
+            else:
+                dirty |= self.hub.ingest(topic, payload, t)
+                # a burst is worked off before the next stats event
+                if self._inbox.qsize() and not dirty:
+                    continue
+            now = time.monotonic()
+            if now >= next_tick or (dirty and now >= next_tick - TICK_S + 0.25):
+                self.hub.send_stats()
+                dirty = False
+                next_tick = now + TICK_S
+
+    # -- life cycle ----------------------------------------------------------------------------
+
+    def start(self) -> ViewServer:
+        """Serve and pump in background threads (returns at once)."""
+        for target, name in ((self.httpd.serve_forever, "view-http"), (self._pump, "view-pump")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        if self.link is not None:
+            self.link.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.hub.close_all()
+        self.httpd.shutdown()
+        self.httpd.server_close()
+        if self.link is not None:
+            self.link.stop()
+        for t in self._threads:
+            t.join(5.0)
+
+    def publish_initialpose(self, body: bytes) -> tuple[int, str]:
+        """The page's initial pose -> ``rfkon/<robot>/initialpose`` (QoS 1)."""
+        if not self.settings.allow_initialpose or self.link is None:
+            self.hub.stats.initialposes_refused += 1
+            return 403, "this view was started without --allow-initialpose"
+        with self.hub.lock:
+            known = frozenset(self.hub.state.robots)
+        try:
+            req = parse_initialpose_request(body, known)
+        except ValueError as err:
+            self.hub.stats.initialposes_refused += 1
+            return 400, str(err)
+        from haskond.mqtt import Topics
+
+        payload = json.dumps(req.payload, separators=(",", ":"))
+        if not self.link.publish(Topics.of(req.robot).initialpose, payload, qos=1):
+            self.hub.stats.initialposes_refused += 1
+            return 503, "not connected to the MQTT broker"
+        self.hub.stats.initialposes_sent += 1
+        log.warning("view: initial pose for %s published: %s", req.robot, payload)
+        return 200, "published"
+
+
+class _Handler(BaseHTTPRequestHandler):
+    view: ViewServer
+    server_version = "haskond-view"
+    protocol_version = "HTTP/1.1"
+    timeout = 60.0  # a request must arrive within this; the event stream sets its own
+
+    def log_message(self, format: str, *args: Any) -> None:
+        log.debug("view http %s: " + format, self.address_string(), *args)
+
+    def _authorised(self) -> bool:
+        password = self.view.settings.password
+        if password is None:
+            return True
+        header = self.headers.get("Authorization", "")
+        if header.startswith("Basic "):
+            try:
+                _, _, given = base64.b64decode(header[6:]).decode("utf-8").partition(":")
+            except (ValueError, UnicodeDecodeError):
+                given = ""
+            if hmac.compare_digest(given.encode(), password.encode()):
+                return True
+        self.send_response(HTTPStatus.UNAUTHORIZED)
+        self.send_header("WWW-Authenticate", 'Basic realm="haskond view"')
+        self.send_header("Content-Length", "0")
+        self.end_headers()
+        return False
+
+    def _send(self, status: int, body: bytes, ctype: str, cache: bool = False) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "max-age=60" if cache else "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def do_HEAD(self) -> None:
+        self.do_GET()
+
+    def do_GET(self) -> None:
+        if not self._authorised():
+            return
+        path = self.path.split("?", 1)[0]
+        v = self.view
+        if path in STATIC:
+            name, ctype = STATIC[path]
+            self._send(200, v._files[name], ctype)
+        elif path == "/map.json":
+            self._send(200, v._map_json, "application/json")
+        elif path == "/stats.json":
+            self._send(200, json.dumps(v.hub.stats_dict()).encode(), "application/json")
+        elif path == "/floorplan" and v._floorplan:
+            ext = Path(v.settings.floorplan_file).suffix.lower()
+            self._send(200, v._floorplan, IMAGE_TYPES.get(ext, "application/octet-stream"), True)
+        elif path == "/events":
+            self._events()
+        else:
+            self._send(404, b"not found\n", "text/plain; charset=utf-8")
+
+    def do_POST(self) -> None:
+        if not self._authorised():
+            return
+        if self.path != "/initialpose":
+            self._send(404, b"not found\n", "text/plain; charset=utf-8")
+            return
+        # a page of another origin cannot send this header without a CORS preflight
+        if self.headers.get("X-Rfkon-View") != "1":
+            self._send(403, b"missing X-Rfkon-View header\n", "text/plain; charset=utf-8")
+            return
+        try:
+            n = int(self.headers.get("Content-Length", "0"))
+        except ValueError:
+            n = -1
+        if not 0 < n <= MAX_PAYLOAD_BYTES:
+            self._send(400, b"bad Content-Length\n", "text/plain; charset=utf-8")
+            return
+        status, text = self.view.publish_initialpose(self.rfile.read(n))
+        self._send(status, (text + "\n").encode(), "text/plain; charset=utf-8")
+
+    def _events(self) -> None:
+        hub = self.view.hub
+        with contextlib.suppress(OSError):
+            self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+        self.connection.settimeout(WRITE_TIMEOUT_S)
+        self.send_response(200)
+        self.send_header("Content-Type", "text/event-stream")
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Accel-Buffering", "no")
+        self.end_headers()
+        client, first = hub.connect()
+        try:
+            self.wfile.write(first)
+            self.wfile.flush()
+            while not client.dropped:
+                data = client.q.get()
+                if data is None:
+                    break
+                self.wfile.write(data)
+                self.wfile.flush()
+        except (OSError, ValueError):
+            pass  # the browser went away (or the write timed out)
+        finally:
+            hub.disconnect(client)
+            self.close_connection = True
