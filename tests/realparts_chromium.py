@@ -154,9 +154,7 @@ class Browser:
             port = self._devtools_port()
             # chromium keeps logging to stderr: drain it, or a full pipe would stall it
             threading.Thread(target=self._drain, daemon=True).start()
-            req = urllib.request.Request(
-                f"http://127.0.0.1:{port}/json/new?{url}", method="PUT"
-            )
+            req = urllib.request.Request(f"http://127.0.0.1:{port}/json/new?{url}", method="PUT")
             with urllib.request.urlopen(req, timeout=DEADLINE_S) as resp:
                 target = json.load(resp)
             self.ws = _WebSocket(target["webSocketDebuggerUrl"])
