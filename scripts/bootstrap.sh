@@ -1,14 +1,16 @@
 # shellcheck shell=bash
 # Sourced by scripts/test and scripts/demo: makes a fresh Debian-like machine ready.
-# - as root, installs the Debian packages the suite needs (mosquitto, libsystemd-dev, pkg-config);
+# - as root, installs the Debian packages the suite needs (mosquitto, libsystemd-dev, pkg-config,
+#   chromium, ...);
 #   otherwise says which are missing;
 # - creates .venv with Python >= 3.11 and installs this package with its test extras
 #   (and the systemd extra when libsystemd can be found by pkg-config).
 # Re-running is cheap: pip is skipped while pyproject.toml is unchanged.
 
 # mosquitto: the tests' MQTT broker; libsystemd-dev + pkg-config + gcc: building systemd-python;
-# openssl: test certificates (MQTT and KONSENS TLS); systemd: systemd-analyze for the unit checks.
-RFKON_DEB_PACKAGES=(mosquitto libsystemd-dev pkg-config gcc openssl systemd)
+# openssl: test certificates (MQTT and KONSENS TLS); systemd: systemd-analyze for the unit checks;
+# chromium: the headless browser that tests the view's page (tests/test_view_browser.py).
+RFKON_DEB_PACKAGES=(mosquitto libsystemd-dev pkg-config gcc openssl systemd chromium)
 
 rfkon_log() { printf '[rfkon] %s\n' "$*" >&2; }
 
