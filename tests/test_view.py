@@ -386,13 +386,13 @@ def test_the_view_survives_a_broker_restart(view: tuple[ViewServer, Any]) -> Non
 def test_twenty_pages_and_a_stalled_one_does_not_hold_up_the_others(mosquitto: Any) -> None:  # noqa: F811
     """A page that stops reading is dropped once its bounded queue is full; the 19 others
     get every pose in order, and no MQTT message is lost at the server."""
-    server = start_view(mosquitto.url)
+    server = start_view(mosquitto.url, client_queue=8)  # queued writes (batches) per client
     wait_subscribed(server)
     stalled = EventStream(port_of(server), read=False, rcvbuf=4096)
     pages = [EventStream(port_of(server)) for _ in range(19)]
     wait_for(lambda: server.hub.n_clients == 20, "20 clients")
     pub = Publisher(mosquitto.port)
-    n = 1200  # the stalled page holds ~64 kB of socket buffers + 256 queued events, < n
+    n = 3000  # the stalled page holds ~64 kB of socket buffers + 8 batches, far fewer
     try:
         for first in range(1, n + 1, 100):
             for i in range(first, first + 100):

@@ -49,6 +49,8 @@ INBOX = 10_000
 SEND_BUFFER_BYTES = 64 * 1024
 """Kernel send buffer of an event stream: a stalled browser holds this much, not megabytes."""
 WRITE_TIMEOUT_S = 10.0
+BATCH_S = 0.05
+"""Messages arriving within this are sent to the pages together (latency <= this)."""
 RETRY_MS = 1000
 STATIC = {
     "/": ("index.html", "text/html; charset=utf-8"),
@@ -154,14 +156,21 @@ class Hub:
         with self.lock:
             return self._stats_locked()
 
-    def ingest(self, topic: str, payload: bytes, now_s: float) -> bool:
-        """One MQTT message; returns whether the counters changed without a page event
-        being sent (a malformed message: the caller sends ``stats`` soon)."""
+    def ingest(self, messages: list[tuple[str, bytes, float]]) -> bool:
+        """MQTT messages ``(topic, payload, receive time)``, sent on as one write per
+        client; returns whether the counters changed without a page event being sent (a
+        malformed message: the caller sends ``stats`` soon)."""
         with self.lock:
-            events = self.state.ingest(topic, payload, now_s)
-            shown = [e for e in events if e[0] != "stats"]
+            shown: list[PageEvent] = []
+            quiet = False
+            for topic, payload, now_s in messages:
+                for e in self.state.ingest(topic, payload, now_s):
+                    if e[0] == "stats":
+                        quiet = True
+                    else:
+                        shown.append(e)
             self._broadcast_locked(shown)
-            return len(shown) != len(events)
+            return quiet
 
     def add_pose(self, robot: str, fix: PoseFix, now_s: float) -> None:
         """A pose that does not come over MQTT (``haskond replay --view``)."""
@@ -257,14 +266,18 @@ class ViewServer:
                     dirty = True
             now = time.monotonic()
             try:
-                topic, payload, t = self._inbox.get(timeout=max(0.0, min(0.2, next_tick - now)))
+                first = self._inbox.get(timeout=max(0.0, min(0.2, next_tick - now)))
             except queue.Empty:
                 pass
             else:
-                dirty |= self.hub.ingest(topic, payload, t)
-                # a burst is worked off before the next stats event
-                if self._inbox.qsize() and not dirty:
-                    continue
+                # what arrives within BATCH_S goes out together: one wake-up and one write
+                # per client instead of one per message (CPU), at most BATCH_S later
+                self._stop.wait(BATCH_S)
+                batch = [first]
+                with contextlib.suppress(queue.Empty):
+                    while len(batch) < INBOX:
+                        batch.append(self._inbox.get_nowait())
+                dirty |= self.hub.ingest(batch)
             now = time.monotonic()
             if now >= next_tick or (dirty and now >= next_tick - TICK_S + 0.25):
                 self.hub.send_stats()
