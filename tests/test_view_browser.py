@@ -6,6 +6,7 @@ that is how the README's picture is made)."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import subprocess
@@ -211,3 +212,114 @@ def test_demo_replay_in_the_view(tmp_path: Path) -> None:
     keep = os.environ.get("RFKON_VIEW_SCREENSHOT")
     if keep:
         Path(keep).write_bytes(shot)
+
+
+def test_initial_pose_tool_publishes_after_the_confirmation(
+    mosquitto: Any,  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    """Click at a map point and drag towards +y: after the (accepted) confirmation the
+    robot's initialpose topic gets that point and theta = 90 deg."""
+    proc = Proc(
+        ["view", "--mqtt", mosquitto.url, "--map", str(MAP), "--listen", "127.0.0.1:0",
+         "--allow-initialpose"],
+        tmp_path,
+    )  # fmt: skip
+    got: list[bytes] = []
+    sub = paho.Client(CallbackAPIVersion.VERSION2, protocol=paho.MQTTv311)
+    sub.on_message = lambda c, u, m: got.append(bytes(m.payload))
+    sub.connect("127.0.0.1", mosquitto.port)
+    sub.subscribe("rfkon/robot1/initialpose", 1)
+    sub.loop_start()
+    try:
+        url = proc.url()
+
+        def robot1_known() -> bool:
+            sub.publish(
+                "rfkon/robot1/pose", pose("robot1", 8.0, 8.0, 0.0, 1), qos=1
+            ).wait_for_publish(5)
+            return bool(json.loads(_get(url + "stats.json"))["robots"] == 1)
+
+        wait_for(robot1_known, "robot1 at the view")
+        b = Browser(url)
+        try:
+            b.wait_for("!document.getElementById('ip-tools').hidden", "the initial pose tool")
+            b.evaluate("window.confirm = (text) => { window.confirmed = text; return true; }")
+            b.evaluate("document.getElementById('ip-tool').click()")
+            u, v, left, top = b.evaluate(
+                "(() => { const p = window.rfkonView.toCanvas(2.4, 3.6);"
+                " const r = document.getElementById('map').getBoundingClientRect();"
+                " return [p[0], p[1], r.left, r.top]; })()"
+            )
+            x0, y0 = left + u, top + v
+            for kind, y in (
+                ("mousePressed", y0),
+                ("mouseMoved", y0 - 30),
+                ("mouseReleased", y0 - 60),
+            ):
+                b.call("Input.dispatchMouseEvent", type=kind, x=x0, y=y, button="left",
+                       buttons=1 if kind != "mouseReleased" else 0, clickCount=1)  # fmt: skip
+            confirmed = b.wait_for("window.confirmed", "the confirmation dialog")
+        finally:
+            b.close()
+        wait_for(lambda: got, "the initial pose on MQTT")
+    finally:
+        sub.disconnect()
+        sub.loop_stop()
+        proc.stop()
+    assert "robot1" in confirmed and "theta = 90 deg" in confirmed
+    msg = json.loads(got[0])
+    assert msg["x"] == pytest.approx(2.4, abs=0.05) and msg["y"] == pytest.approx(3.6, abs=0.05)
+    assert msg["theta"] == pytest.approx(math.pi / 2, abs=0.02)
+
+
+def test_the_page_reconnects_by_itself_after_a_server_restart(
+    mosquitto: Any,  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    """The view stops: the page says so; the view starts again on the same port: the page
+    reconnects (EventSource retry) and shows the robots without a reload."""
+    port = _free_port()
+    args = ["view", "--mqtt", mosquitto.url, "--map", str(MAP), "--listen", f"127.0.0.1:{port}"]
+    pub = paho.Client(CallbackAPIVersion.VERSION2, protocol=paho.MQTTv311)
+    pub.connect("127.0.0.1", mosquitto.port)
+    pub.loop_start()
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    proc = Proc(args, tmp_path / "a")
+    b = None
+    try:
+        url = proc.url()
+        b = Browser(url)
+        b.wait_for("document.getElementById('conn').dataset.state === 'live'", "live")
+        proc.stop()
+        b.wait_for("document.getElementById('conn').dataset.state === 'reconnecting'",
+                   "the page telling it lost the server")  # fmt: skip
+        proc = Proc(args, tmp_path / "b")
+        proc.url()
+
+        def shown() -> bool:
+            pub.publish(
+                "rfkon/robot7/pose", pose("robot7", 5.0, 6.0, 0.0, 1), qos=1
+            ).wait_for_publish(5)
+            return bool(
+                b.evaluate("document.querySelector('#row-robot7 .c-y')?.textContent === '6.00'")
+            )
+
+        wait_for(shown, "robot7 on the reconnected page")
+        state = b.evaluate("document.getElementById('conn').dataset.state")
+    finally:
+        if b is not None:
+            b.close()
+        pub.disconnect()
+        pub.loop_stop()
+        proc.stop()
+    assert state == "live"
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
