@@ -483,3 +483,119 @@ def test_the_page_files_come_from_the_package_and_name_no_other_host() -> None:
             assert "http://" not in text and "https://" not in text and "//cdn" not in text
     finally:
         server.stop()
+
+
+# ------------------------------------------------------------------------------ the command
+
+
+class ViewProc:
+    """``python -m haskond view ...``; its URL from stderr."""
+
+    def __init__(self, args: list[str], tmp: Path) -> None:
+        import subprocess
+        import sys
+
+        self.err = tmp / "view.err"
+        self.fh = open(self.err, "wb")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen([sys.executable, "-m", "haskond", "view", *args],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=self.fh)  # fmt: skip
+
+    def url(self) -> str:
+        import re
+
+        def found() -> str | None:
+            text = self.err.read_text()
+            assert self.proc.poll() is None, text
+            m = re.search(r"the view is at (http://\S+/)", text)
+            return m.group(1) if m else None
+
+        return str(wait_for(found, "the view's URL"))
+
+    def stop(self) -> int:
+        self.proc.terminate()
+        code = self.proc.wait(10)
+        self.fh.close()
+        return code
+
+
+def _get(url: str) -> bytes:
+    import urllib.request
+
+    with urllib.request.urlopen(url, timeout=10) as resp:
+        return bytes(resp.read())
+
+
+MAP = ROOT / "tests" / "data" / "maps" / "paper_synthetic.json"
+PNG_1X1 = base64.b64decode(
+    "iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAYAAAAfFcSJAAAADUlEQVR42mP8z8BQDwAEhQGAhKmMIQAAAABJRU5ErkJggg=="
+)
+
+
+def test_view_serves_map_aps_and_floorplan(mosquitto: Any, tmp_path: Path) -> None:  # noqa: F811
+    aps = {"format": "rfkon-aps", "version": 1,
+           "aps": [{"bssid": "02:00:00:00:00:01", "status": "ok", "x_m": 1.0, "y_m": 9.0,
+                    "sigma_pos_m": 0.2}]}  # fmt: skip
+    (tmp_path / "aps.json").write_text(json.dumps(aps))
+    (tmp_path / "plan.png").write_bytes(PNG_1X1)
+    (tmp_path / "plan.json").write_text(
+        json.dumps({"image": "plan.png", "px_per_m": 40, "origin_px": [10, 410]})
+    )
+    p = ViewProc(["--mqtt", mosquitto.url, "--map", str(MAP), "--aps", str(tmp_path / "aps.json"),
+                  "--floorplan", str(tmp_path / "plan.json"), "--listen", "127.0.0.1:0"],
+                 tmp_path)  # fmt: skip
+    try:
+        url = p.url()
+        layer = json.loads(_get(url + "map.json"))
+        image = _get(url + "floorplan")
+    finally:
+        assert p.stop() == 0
+    assert layer["bounds"] == [0.0, 0.0, 10.0, 10.0] and len(layer["landmarks"]) == 81
+    assert layer["aps"] == [{"bssid": "02:00:00:00:00:01", "x": 1.0, "y": 9.0, "sigma_m": 0.2}]
+    assert layer["floorplan"] == {"url": "/floorplan", "px_per_m": 40.0, "origin_px": [10.0, 410.0]}
+    assert image == PNG_1X1
+    assert layer["allow_initialpose"] is False
+
+
+def test_view_map_from_mongo(mosquitto: Any, mongo_server: Any, mongo_db: str,  # noqa: F811
+                             tmp_path: Path) -> None:  # fmt: skip
+    from test_mapstore import COLL, insert_survey, survey
+
+    from haskond.mapstore import load_radio_map
+
+    with mongo_server.client() as client:
+        insert_survey(client[mongo_db][COLL], *survey(3))
+    want = load_radio_map(mongo_server.uri, mongo_db)
+    p = ViewProc(["--mqtt", mosquitto.url, "--mongo", mongo_server.uri, "--db", mongo_db,
+                  "--listen", "127.0.0.1:0"], tmp_path)  # fmt: skip
+    try:
+        layer = json.loads(_get(p.url() + "map.json"))
+    finally:
+        p.stop()
+    assert layer["landmarks"] == [[round(x, 4), round(y, 4)] for x, y in want.positions.tolist()]
+    assert layer["bounds"] == list(want.bounds)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--listen", "nowhere"], "--listen: expected HOST:PORT, got 'nowhere'"),
+        (["--aps", str(MAP)], "not an AP file of `konsens aps estimate`"),
+        (["--floorplan", str(MAP)], "floorplan.image must be a file name"),
+        (["--map", "/nonexistent.json"], "/nonexistent.json: cannot read"),
+        (["--tls-key", str(MAP)], "--tls-key needs --tls-cert"),
+        (["--listen", "192.0.2.1:8080"], "cannot listen on 192.0.2.1:8080"),
+    ],
+)
+def test_bad_flags_are_one_line_errors(args: list[str], message: str) -> None:
+    import subprocess
+    import sys
+
+    res = subprocess.run(
+        [sys.executable, "-m", "haskond", "view", "--mqtt", "mqtt://127.0.0.1:1", *args],
+        capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("haskond view: error: "), res.stderr
+    assert message in lines[0]
