@@ -42,9 +42,13 @@ class BadMessageError(ValueError):
         self.detail = detail
 
 
+_NUMBER = (float, int)  # exact types: a bool is an int subclass, not a number here
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)  # made once: per-call is slow
+
+
 def _finite(doc: Mapping[str, Any], key: str) -> float:
     v = doc.get(key)
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+    if type(v) not in _NUMBER or not math.isfinite(v):
         raise BadMessageError("bad_field", f"{key!r} must be a finite number, got {v!r}")
     return float(v)
 
@@ -338,7 +342,7 @@ def encode_event(event: PageEvent) -> bytes:
     """One Server-Sent Event: ``event: <name>`` and one ``data:`` line of compact JSON
     (JSON text has no raw newline), then a blank line."""
     name, data = event
-    body = json.dumps(data, separators=(",", ":"), allow_nan=False)
+    body = _ENCODER.encode(data)
     return f"event: {name}\ndata: {body}\n\n".encode()
 
 
