@@ -115,12 +115,12 @@ def test_malformed_messages_are_counted_by_reason_and_never_raise() -> None:
     st = s.stats()
     assert st["malformed"] == len(bad)
     assert st["by_reason"] == {
-        "bad_field": 6,
+        "bad_field": 5,
         "bad_topic": 1,
         "not_json": 2,
         "not_object": 1,
         "too_large": 1,
-    } or sum(st["by_reason"].values()) == len(bad)
+    }
     assert "robot1" not in s.robots or s.robots["robot1"].pose is None
     assert st["last_error"].startswith("rfkon/robot1/pose: too_large")
 

@@ -195,11 +195,13 @@ def test_demo_replay_in_the_view(tmp_path: Path) -> None:
             b.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
             r = robot_pixel(b, "replay")
             err = b.evaluate("document.querySelector('#row-replay .c-err').textContent")
+            n_particles = b.evaluate("window.rfkonView.robots.get('replay').particles.x.length")
             shot = b.screenshot()
         finally:
             b.close()
     finally:
         proc.stop()
+    assert n_particles == 250  # every 4th of the 1000 particles (at most 300)
     last = json.loads(out.read_text().splitlines()[-1])
     assert (r["x"], r["y"]) == (round(last["x"], 2), round(last["y"], 2))
     truth = last["truth"]

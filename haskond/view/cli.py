@@ -26,6 +26,8 @@ if TYPE_CHECKING:
 
 DEFAULT_LISTEN = "127.0.0.1:8080"
 REPLAY_ROBOT = "replay"
+REPLAY_PARTICLES = 300
+"""Particles of the replay's filter sent to the page per pose (every k-th)."""
 LOOPBACK = ("127.0.0.1", "::1", "localhost")
 
 
@@ -332,7 +334,13 @@ class ReplayOutputs:
             seq=self._seq,
             truth=rec.truth,
         )
-        self.server.hub.add_pose(self.robot, fix, time.monotonic())
+        hub = self.server.hub
+        hub.add_pose(self.robot, fix, time.monotonic())
+        parts = localizer.filter.particles
+        step = max(1, math.ceil(len(parts) / REPLAY_PARTICLES))
+        xs = [round(float(v), 3) for v in parts[::step, 0]]
+        ys = [round(float(v), 3) for v in parts[::step, 1]]
+        hub.add_particles(self.robot, xs, ys)
 
     def finish(self, log_path: str) -> int:
         """After the replay: write the bag; keep the page up until Ctrl-C. Exit status."""

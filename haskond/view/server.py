@@ -177,6 +177,11 @@ class Hub:
         with self.lock:
             self._broadcast_locked(self.state.add_pose(robot, fix, now_s))
 
+    def add_particles(self, robot: str, xs: list[float], ys: list[float]) -> None:
+        """A particle cloud that does not come over MQTT (``haskond replay --view``)."""
+        with self.lock:
+            self._broadcast_locked(self.state.add_particles(robot, xs, ys))
+
     def send_stats(self) -> None:
         with self.lock:
             self._broadcast_locked([("stats", self._stats_locked())])

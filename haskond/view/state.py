@@ -308,9 +308,13 @@ class ViewState:
                 raise BadMessageError("bad_field", "particle coordinates must be finite numbers")
             out_x.append(round(float(vx), 3))
             out_y.append(round(float(vy), 3))
+        return self.add_particles(robot, out_x, out_y)
+
+    def add_particles(self, robot: str, xs: list[float], ys: list[float]) -> list[PageEvent]:
+        """A validated particle cloud of ``robot`` (m; also the replay's way in)."""
         rv = self._robot(robot)
-        rv.particles = (out_x, out_y)
-        return [("particles", {"robot": robot, "x": out_x, "y": out_y})]
+        rv.particles = (xs, ys)
+        return [("particles", {"robot": robot, "x": xs, "y": ys})]
 
     def stats(self) -> dict[str, Any]:
         """Counters: ``received``, ``malformed`` (total and ``by_reason``), ``last_error``,
