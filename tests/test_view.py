@@ -599,3 +599,32 @@ def test_bad_flags_are_one_line_errors(args: list[str], message: str) -> None:
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("haskond view: error: "), res.stderr
     assert message in lines[0]
+
+
+def test_https_with_a_password(tmp_path: Path) -> None:
+    """``--tls-cert``/``--tls-key`` and ``--http-password-file`` together: the event stream
+    over TLS with the password; without it, 401."""
+    from realparts_konsens import client_context, make_cert
+
+    cert, key = make_cert(tmp_path)
+    server = start_view(None, password="pw", tls_cert=str(cert), tls_key=str(key))
+    try:
+        assert server.url.startswith("https://127.0.0.1:")
+        ctx = client_context(cert)
+        for auth, want in ((None, 401), ("u:pw", 200)):
+            c = http.client.HTTPSConnection("127.0.0.1", port_of(server), timeout=10, context=ctx)
+            headers = {} if auth is None else {
+                "Authorization": "Basic " + base64.b64encode(auth.encode()).decode()}  # fmt: skip
+            c.request("GET", "/stats.json", headers=headers)
+            r = c.getresponse()
+            body = r.read()
+            c.close()
+            assert r.status == want
+        assert json.loads(body)["clients"] == 0
+        plain = http.client.HTTPConnection("127.0.0.1", port_of(server), timeout=10)
+        with pytest.raises((http.client.HTTPException, OSError)):  # no HTTP without TLS
+            plain.request("GET", "/stats.json")
+            plain.getresponse()
+        plain.close()
+    finally:
+        server.stop()
