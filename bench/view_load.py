@@ -130,7 +130,7 @@ def measure(duration_s: float, robots: int, rate_hz: float, clients: int) -> dic
             "robots": robots,
             "rate_hz": rate_hz,
             "clients": clients,
-        },  # fmt: skip
+        },
         "machine": machine(),
     }
 
