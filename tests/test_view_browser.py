@@ -144,6 +144,18 @@ def test_legend_and_canvas_show_each_robot_where_it_is(view_proc: tuple[Proc, An
         )
         b.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
         r1, r2 = robot_pixel(b, "robot1"), robot_pixel(b, "robot2")
+        # idle (only the server's 2-s stats events arrive): no frame is drawn
+        draws = b.evaluate("window.rfkonView.draws")
+        b.wait_for("(() => { const s = window.rfkonView.stats; window.n = (window.n || 0) + 1;"
+                   " return window.n > 25; })()", "a few seconds of an idle page")  # fmt: skip
+        idle_draws = b.evaluate("window.rfkonView.draws") - draws
+        # one pose: at most one more frame (redrawn at the pose rate)
+        pub.publish(
+            "rfkon/robot2/pose", pose("robot2", 7.5, 8.25, 1.5708, 2), qos=1
+        ).wait_for_publish(5)
+        b.wait_for("window.rfkonView.robots.get('robot2').row.seq === 2", "robot2's second pose")
+        b.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+        pose_draws = b.evaluate("window.rfkonView.draws") - draws
         shot = b.screenshot()
         theta2 = b.evaluate("document.querySelector('#row-robot2 .c-theta').textContent")
         empty = b.evaluate(
@@ -155,6 +167,7 @@ def test_legend_and_canvas_show_each_robot_where_it_is(view_proc: tuple[Proc, An
         b.close()
         pub.disconnect()
         pub.loop_stop()
+    assert idle_draws == 0 and pose_draws == 1
     assert (r1["x"], r1["y"], r1["state"]) == (2.4, 3.6, "converged")
     assert (r2["x"], r2["y"], theta2) == (7.5, 8.25, "90.0")
     assert r1["colour"] != r2["colour"]

@@ -213,8 +213,10 @@
     ctx.beginPath(); ctx.arc(placing.u, placing.v, 8, 0, 2 * Math.PI); ctx.stroke();
     ctx.beginPath(); ctx.moveTo(placing.u, placing.v); ctx.lineTo(placing.du, placing.dv); ctx.stroke();
   }
+  let draws = 0; // frames drawn: the tests check that an idle page does not redraw
   function draw() {
     scheduled = false;
+    draws += 1;
     if (!view) fit();
     const { w, h } = size();
     ctx.clearRect(0, 0, w, h);
@@ -350,7 +352,11 @@
   }, 1000);
   document.addEventListener("visibilitychange", () => { if (!document.hidden) request(); });
   window.addEventListener("resize", resize);
-  window.rfkonView = { toCanvas, toMetres, robots, fit, get stats() { return stats; } };
+  window.rfkonView = {
+    toCanvas, toMetres, robots, fit,
+    get stats() { return stats; },
+    get draws() { return draws; },
+  };
 
   // -- pan, zoom, initial pose -------------------------------------------------------------------
   let drag = null;
