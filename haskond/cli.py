@@ -1,7 +1,7 @@
 """The ``haskond`` command line: ``haskond.cli:main`` and ``python -m haskond``.
 
 [IO] command line. Subcommands (DESIGN.md, stable): ``replay``, ``record``, ``run``,
-``listen``, and the tools ``config`` and ``map``. Each family lives in its own module
+``listen``, and the tools ``config``, ``map`` and ``view``. Each family lives in its own module
 ``haskond/cli_<family>.py`` with ``add_parser(sub)``, which registers its parser(s) and sets
 ``func`` (``run(args) -> exit status``) on each; to add a family, write such a module and
 list it in :data:`FAMILIES`. Only these modules of haskond print (ruff T20).
@@ -15,8 +15,9 @@ import sys
 
 from haskond import cli_config, cli_listen, cli_map, cli_record, cli_replay, cli_run
 from haskond.cli_args import add_common_flags, log_level
+from haskond.view import cli as cli_view
 
-FAMILIES = (cli_replay, cli_record, cli_run, cli_listen, cli_config, cli_map)
+FAMILIES = (cli_replay, cli_record, cli_run, cli_listen, cli_config, cli_map, cli_view)
 """The command families, in the order ``haskond --help`` lists them."""
 
 
