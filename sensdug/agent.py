@@ -31,7 +31,7 @@ from haskond.scanner import ScanError, Scanner
 from haskond.service import Notifier
 from haskond.wifi import Scan
 from sensdug.config import SensdugConfig, parse_host_port
-from sensdug.outbox import Outbox
+from sensdug.outbox import Outbox, OutboxError
 from sensdug.protocol import (
     DO_NOT_RESEND,
     MAX_READINGS,
@@ -90,6 +90,8 @@ class AgentStats:
     connects: int = 0
     connect_failures: int = 0
     disconnects: int = 0  # sessions that ended with an error
+    not_queued: int = 0  # scans that became a message the outbox could not take
+    outbox_errors: int = 0  # outbox read/write failures (other than a full disk)
 
 
 def message_from_scan(
@@ -205,10 +207,33 @@ class Agent:
         return self._put(msg, line)
 
     def _put(self, msg: NodeMessage, line: bytes) -> bool:
-        self.outbox.put(msg.msg_id, line)
+        """Into the outbox; False (counted, logged by the outbox or here) when it could
+        not take the line: the disk is full even after dropping, or SQLite failed."""
+        try:
+            queued = self.outbox.put(msg.msg_id, line)
+        except OutboxError as err:
+            self.stats.outbox_errors += 1
+            log.error("scan not queued: %s", err)
+            queued = False
+        if not queued:
+            self.stats.not_queued += 1
+            return False
         self.stats.scans += 1
         self._queued.set()
         return True
+
+    def status(self) -> str:
+        """One line of counters (systemd STATUS=, the summary on stop)."""
+        st, box = self.stats, self.outbox
+        text = (
+            f"scans {st.scans}, sent {st.sent}, acked {st.acked}, rejected {st.rejected}, "
+            f"queued {len(box)}, dropped {box.stats.dropped_total}"
+        )
+        if st.not_queued:
+            text += f", not queued {st.not_queued}"
+        if st.scan_failures:
+            text += f", scan failures {st.scan_failures}"
+        return text + (", DISK FULL" if box.disk_full else "")
 
     def run(self) -> None:
         """Scan every ``interval_s`` until :meth:`stop`; READY=1 once the outbox is open
@@ -222,10 +247,7 @@ class Agent:
             while not self.stop_event.is_set():
                 self.scan_once()
                 self._watchdog()
-                self._notifier.status(
-                    f"scans {self.stats.scans}, acked {self.stats.acked}, queued "
-                    f"{len(self.outbox)}, dropped {self.outbox.stats.dropped_total}"
-                )
+                self._notifier.status(self.status())
                 next_t += self.cfg.interval_s
                 delay = next_t - time.monotonic()
                 if delay < 0:  # scans take longer than the interval: no catch-up burst
@@ -326,6 +348,11 @@ class Agent:
             self.stats.connects += 1
             try:
                 self._session(sock, backoff)
+            except OutboxError as err:  # before OSError: it is one
+                self.stats.outbox_errors += 1
+                delay = backoff.next_s()
+                log.error("outbox failed (%s); retrying in %.2f s", err, delay)
+                self.stop_event.wait(delay)
             except (OSError, ProtocolError) as err:
                 self.stats.disconnects += 1
                 delay = backoff.next_s()

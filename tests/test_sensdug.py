@@ -547,3 +547,100 @@ def test_sensdug_run_cli_until_sigterm(
         assert len(ids) == len(set(ids)) == len(fake_iw.calls())  # one message per iw scan
         with mongo_server.client() as c:
             assert {d["node"] for d in c[mongo_db][WIFI].find()} == {"cli-node"}
+
+
+# --------------------------------------------------------------------------- full disk
+
+
+def big_scan(n_aps: int = 200) -> Scan:
+    """A scan whose message line is about 25 kB (long SSIDs), to fill a disk quickly."""
+    return Scan(0.0, time.time(), "wlan0", tuple(
+        BSS(f"aa:bb:cc:dd:{i // 256:02x}:{i % 256:02x}", f"s{i:03d}" + "x" * 60, 2412.0,
+            -30.0 - i % 80) for i in range(n_aps)
+    ))  # fmt: skip
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Iterator[Path]:
+    """A real 1 MiB file system: a tmpfs mounted at ``tmp_path/small`` (needs root)."""
+    d = tmp_path / "small"
+    d.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a 1 MiB tmpfs for the full-disk test needs root")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m,mode=0700", "tmpfs", str(d)],
+                       capture_output=True, text=True, timeout=30)  # fmt: skip
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip() or r.returncode}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True, timeout=30)
+
+
+def test_outbox_on_sqlite_full_drops_the_oldest_instead_of_raising(tmp_path: Path) -> None:
+    """SQLITE_FULL staged without a mount: the writing connection may grow the database
+    to 40 pages (PRAGMA max_page_count). put() used to raise (its ROLLBACK after SQLite's
+    own rollback hid the error as "cannot rollback - no transaction is active")."""
+    box = Outbox(tmp_path / "o.sqlite3", max_bytes=10_000_000)
+    box._db().execute("PRAGMA max_page_count = 40")  # this thread's connection: put's
+    line = b"y" * 3000 + b"\n"
+    results = [box.put(f"m{i:03d}", line) for i in range(120)]
+    assert all(results)  # each new line took the place of old ones
+    kept = [e.msg_id for e in box.peek(1000)]
+    assert box.stats.dropped == 120 - len(kept) > 0 and box.stats.lost == 0
+    assert kept == [f"m{i:03d}" for i in range(120 - len(kept), 120)]  # the newest
+    assert box.stats.disk_full >= 1
+    assert box.remove(kept) == len(kept) and len(box) == 0
+    box.close()
+
+
+def test_full_disk_is_a_state_and_the_outbox_drains_when_konsens_returns(
+    small_disk: Path,
+    fake_iw: FakeIw,
+    mongo_server: MongoServer,
+    mongo_db: str,
+    tmp_path: Path,
+    running: list[Running],
+    caplog: pytest.LogCaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The state dir on a real 1 MiB tmpfs, KONSENS down: scans fill the disk; the agent
+    keeps running, says so once (log, STATUS=), drops the oldest messages, counts them;
+    KONSENS back: everything still queued is stored once and the outbox drains."""
+    from haskond.service import Notifier
+
+    port = free_port()
+    notify = NotifySocket(tmp_path / "notify.sock")
+    monkeypatch.setenv("NOTIFY_SOCKET", str(notify.path))  # systemd-python reads it there
+    ids = (f"n1-{i:05d}" for i in range(100_000))
+    agent = Agent(
+        agent_config(tmp_path, port, state_dir=str(small_disk)),
+        rng=random.Random(8),
+        notifier=Notifier(),
+        new_msg_id=lambda: next(ids),
+    )
+    try:
+        caplog.set_level("WARNING", logger="sensdug.outbox")
+        for _ in range(60):  # ~25 kB each: about twice what the disk holds
+            assert agent.enqueue_scan(big_scan())
+        assert agent.outbox.disk_full and agent.outbox.stats.dropped > 0
+        running.append(Running(agent))  # the scan loop on a full disk (fake iw scans)
+        scans = agent.stats.scans
+        wait_for(lambda: agent.stats.scans >= scans + 5, what="5 scans on the full disk")
+        wait_for(lambda: any("DISK FULL" in f for f in notify.fields()), what="STATUS=")
+        assert running[0].thread.is_alive()
+        with KonsensInThread(konsens_config(mongo_server, mongo_db, listen=f"127.0.0.1:{port}")):
+            wait_for(lambda: agent.stats.acked >= agent.stats.scans - agent.outbox.stats.dropped,
+                     what="every queued message acknowledged")  # fmt: skip
+            running[0].stop()
+            drain(agent)
+        stored = stored_ids(mongo_server, mongo_db)
+        queued = agent.stats.scans - agent.outbox.stats.dropped
+        assert len(stored) == len(set(stored)) == queued > 0
+        assert f"n1-{agent.stats.scans + agent.stats.not_queued - 1:05d}" in stored  # newest
+        full_warnings = [r for r in caplog.records if "disk is full" in r.getMessage()]
+        assert len(full_warnings) == agent.outbox.stats.disk_full == 1  # logged once
+        print(f"full disk: {agent.stats.scans} scans, {agent.outbox.stats.dropped} dropped, "
+              f"{agent.stats.not_queued} not queued, {len(stored)} stored; {agent.status()}")  # fmt: skip
+    finally:
+        notify.close()
