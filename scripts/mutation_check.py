@@ -193,6 +193,15 @@ MUTATIONS = (
         "the recovery trigger learns an outlying gap at full weight (a lost spell becomes normal)",
         (*RECOVERY_TESTS, *FILTER_TESTS),
     ),
+    # --- sensdug ---
+    Mutation(
+        "outbox-duplicate-bytes-counted",
+        "sensdug/outbox.py",
+        r"if trim is None:  # already queued\n(\s*)return True",
+        r"if trim is None:  # already queued\n\1self._bytes += len(line)\n\1return True",
+        "the outbox counts the bytes of an ignored duplicate msg_id (drops an old line early)",
+        ("tests/test_sensdug.py",),
+    ),
 )
 
 

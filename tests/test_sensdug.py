@@ -148,24 +148,39 @@ def test_message_from_scan_skips_what_the_protocol_refuses() -> None:
     assert skipped == 3
 
 
+LINE_1001 = b"x" * 1000 + b"\n"  # 65 of them fit in 65,536 bytes (65,065), 66 do not
+
+
 def test_outbox_is_durable_bounded_and_drops_the_oldest(tmp_path: Path) -> None:
     path = tmp_path / "o.sqlite3"
     box = Outbox(path, max_bytes=65536)
-    line = b"x" * 1000 + b"\n"
     for i in range(100):
-        box.put(f"m{i}", line)
-    box.put("m99", line)  # the same msg_id again: ignored
-    assert box.size_bytes <= 65536
+        box.put(f"m{i}", LINE_1001)
+    assert box.size_bytes == 65 * 1001
     kept = [e.msg_id for e in box.peek(1000)]
-    assert kept == [f"m{i}" for i in range(100 - len(kept), 100)]  # the newest survive
-    assert box.stats.dropped == 100 - len(kept) > 0
+    assert kept == [f"m{i}" for i in range(35, 100)]  # exactly the 35 oldest dropped
+    assert box.stats.dropped == 35
     assert box.remove(["m99", "nope"]) == 1
     box.close()
     again = Outbox(path, max_bytes=65536)  # reopened, as after a reboot
     assert [e.msg_id for e in again.peek(1000)] == kept[:-1]
-    assert again.stats.dropped_total == 100 - len(kept)
+    assert again.stats.dropped_total == 35 and again.size_bytes == 64 * 1001
     assert again.peek(2, after_seq=again.peek(1)[0].seq)[0].msg_id == kept[1]
     again.close()
+
+
+def test_outbox_ignores_a_duplicate_msg_id_in_its_byte_count(tmp_path: Path) -> None:
+    """65 lines of 1,001 B fill 65,065 of 65,536 B; the same msg_id again is ignored and
+    adds no bytes, so nothing is dropped; the 66th new line drops exactly the oldest."""
+    box = Outbox(tmp_path / "o.sqlite3", max_bytes=65536)
+    for i in range(65):
+        assert box.put(f"m{i}", LINE_1001)
+    assert box.put("m64", LINE_1001)  # a resent scan: already queued
+    assert (box.stats.dropped, box.size_bytes, len(box), box.stats.put) == (0, 65065, 65, 65)
+    assert box.put("m65", LINE_1001)
+    assert (box.stats.dropped, box.size_bytes, len(box)) == (1, 65065, 65)
+    assert box.peek(1)[0].msg_id == "m1"
+    box.close()
 
 
 @pytest.mark.parametrize(
@@ -640,7 +655,6 @@ def test_full_disk_is_a_state_and_the_outbox_drains_when_konsens_returns(
         assert f"n1-{agent.stats.scans + agent.stats.not_queued - 1:05d}" in stored  # newest
         full_warnings = [r for r in caplog.records if "disk is full" in r.getMessage()]
         assert len(full_warnings) == agent.outbox.stats.disk_full == 1  # logged once
-        print(f"full disk: {agent.stats.scans} scans, {agent.outbox.stats.dropped} dropped, "
-              f"{agent.stats.not_queued} not queued, {len(stored)} stored; {agent.status()}")  # fmt: skip
+        print(f"full disk: {len(stored)} stored; {agent.status()}")
     finally:
         notify.close()
