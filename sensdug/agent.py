@@ -51,6 +51,7 @@ log = logging.getLogger(__name__)
 
 OUTBOX_FILE = "outbox.sqlite3"
 MAX_ACK_BYTES = 4096
+SURVEY_RETRY_S = 0.5  # after a failed survey scan: not a tight loop on a busy radio
 STOP_WAIT_S = 5.0  # under systemd's TimeoutStopSec (20 s in systemd/sensdug.service)
 
 
@@ -80,7 +81,7 @@ class Backoff:
 class AgentStats:
     """Counters of an :class:`Agent`."""
 
-    scans: int = 0  # scans that became a message
+    scans: int = 0  # scans queued as a message
     scan_failures: int = 0  # scans that raised ScanError
     skipped_readings: int = 0  # BSS records left out (no dBm, out of range, no freq)
     sent: int = 0  # lines written to KONSENS (resends included)
@@ -268,22 +269,31 @@ class Agent:
         if self._sender is not None and self._sender.is_alive():
             self._notifier.watchdog()
 
-    def survey(self, n_scans: int, pos: Position, drain_timeout_s: float = 300.0) -> bool:
-        """Queue ``n_scans`` scans tagged ``pos`` (failed scans are retried), then wait
-        until the outbox is empty; True when it drained within ``drain_timeout_s``."""
+    def survey(
+        self,
+        n_scans: int,
+        pos: Position,
+        drain_timeout_s: float = 300.0,
+        interval_s: float = 0.0,
+    ) -> bool:
+        """Queue ``n_scans`` scans tagged ``pos``, ``interval_s`` apart (0: back to back;
+        failed scans are retried), then wait until the outbox is empty; True when it
+        drained within ``drain_timeout_s``."""
         self.start_sender()
         done = failed = 0
         while done < n_scans and not self.stop_event.is_set():
             if self.scan_once(pos):
                 done += 1
+                pause = interval_s
             else:
                 failed += 1
                 if failed > 2 * n_scans + 5:
                     log.error("survey: %d scans failed; giving up after %d of %d", failed,
                               done, n_scans)  # fmt: skip
                     break
-            if done < n_scans:
-                self.stop_event.wait(self.cfg.interval_s)
+                pause = max(interval_s, SURVEY_RETRY_S)
+            if done < n_scans and pause > 0:
+                self.stop_event.wait(pause)
         ok = self.drain(drain_timeout_s) and done == n_scans
         self.stop()
         return ok

@@ -12,25 +12,61 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import math
 import signal
 import socket
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from haskond.errors import ConfigError
+from sensdug.protocol import MAX_ABS_COORD_M
+
+MAX_FLOOR = 1000  # the protocol's bound on pos.floor (sensdug.protocol checks it too)
 
 __all__ = ["konsens_main", "konsens_parser", "sensdug_main", "sensdug_parser"]
 
 log = logging.getLogger("sensdug.cli")
 
 
-def _setup_logging(level: str, identifier: str) -> None:
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error: ``PROG: error: WHAT (see PROG --help)``, exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _add_common_flags(p: argparse.ArgumentParser, prog: str) -> None:
+    """``--version``, ``--log-level``, ``-v/--verbose``: the same on haskond, sensdug and
+    konsens (before the sub-command)."""
+    from haskond import __version__
+
+    p.add_argument("--version", action="version", version=f"{prog} {__version__}")
+    p.add_argument(
+        "--log-level",
+        choices=LOG_LEVELS,
+        default="info",
+        help="log messages of this level and above (default: info)",
+    )
+    p.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="the same as --log-level debug (default: off)",
+    )
+
+
+def _setup_logging(args: argparse.Namespace, identifier: str) -> None:
     """stderr, or journald under systemd: the same :func:`haskond.service.setup_logging`
-    as haskond."""
+    as haskond. ``-v`` means debug."""
     from haskond.service import setup_logging
 
+    level = "debug" if args.verbose else args.log_level
     value = getattr(logging, level.upper(), logging.INFO)
     logging.basicConfig(
         level=value,
@@ -95,14 +131,25 @@ def _konsens_serve(args: argparse.Namespace) -> int:
 def konsens_parser() -> tuple[argparse.ArgumentParser, Any]:
     """The ``konsens`` parser and its sub-parsers object (to add sub-commands to); each
     sub-command sets ``func`` (Namespace -> exit status)."""
-    p = argparse.ArgumentParser(prog="konsens", description="the RFKON reading collector")
-    p.add_argument("--log-level", default="info", help="debug, info, warning, error")
-    sub = p.add_subparsers(dest="command", required=True)
+    p = _Parser(prog="konsens", description="the RFKON reading collector")
+    _add_common_flags(p, "konsens")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     s = sub.add_parser("serve", help="accept node messages over TCP and store them in MongoDB")
-    s.add_argument("--config", help="TOML file (systemd/konsens.toml documents every key)")
-    s.add_argument("--listen", help="HOST:PORT to bind (default 127.0.0.1:7447; port 0: any)")
-    s.add_argument("--mongo", help="MongoDB URI (default mongodb://127.0.0.1:27017)")
-    s.add_argument("--db", help="database name (default rfkon)")
+    s.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML file; systemd/konsens.toml documents every key (default: none, "
+        "flags and built-in defaults only)",
+    )
+    s.add_argument(
+        "--listen",
+        metavar="HOST:PORT",
+        help="address to bind; port 0 = any free port (default: 127.0.0.1:7447)",
+    )
+    s.add_argument(
+        "--mongo", metavar="URI", help="MongoDB URI (default: mongodb://127.0.0.1:27017)"
+    )
+    s.add_argument("--db", metavar="NAME", help="database name (default: rfkon)")
     s.set_defaults(func=_konsens_serve)
     from sensdug.apcli import add_aps_parser
 
@@ -129,7 +176,6 @@ def _sensdug_config(args: argparse.Namespace, **extra: Any) -> Any:
             "konsens": args.konsens,
             "node": args.node,
             "iface": args.iface,
-            "interval_s": args.interval,
             "state_dir": args.state_dir,
             **extra,
         },
@@ -142,28 +188,57 @@ def _sensdug_config(args: argparse.Namespace, **extra: Any) -> Any:
     return cfg
 
 
-def _sensdug_run(args: argparse.Namespace) -> int:
+def _open_agent(cfg: Any, prog: str) -> Any:
+    """The agent on ``cfg``, or None after a one-line error (the state directory or its
+    outbox cannot be used: permissions, not a directory, a corrupt file)."""
     from sensdug.agent import Agent
+    from sensdug.outbox import OutboxError
 
-    agent = Agent(_sensdug_config(args))
+    try:
+        return Agent(cfg)
+    except OutboxError as err:
+        print(
+            f"{prog}: error: {err} (give a writable --state-dir, or run as the user that "
+            f"owns {cfg.state_dir})",
+            file=sys.stderr,
+        )
+        return None
+
+
+def _sensdug_run(args: argparse.Namespace) -> int:
+    agent = _open_agent(_sensdug_config(args, interval_s=args.interval), "sensdug run")
+    if agent is None:
+        return 1
     _stop_on_signals(agent.stop_event.set)
-    agent.run()
+    try:
+        agent.run()
+    finally:
+        print(f"sensdug run: stopped; {agent.status()}", flush=True)
     return 0
 
 
 def _sensdug_survey(args: argparse.Namespace) -> int:
-    from sensdug.agent import Agent
-    from sensdug.protocol import Position
+    import time
+
+    from sensdug.protocol import NodeMessage, Position, ProtocolError, encode_line
 
     cfg = _sensdug_config(args)
-    agent = Agent(cfg)
+    pos = Position(args.x, args.y, args.floor, args.map)
+    try:  # the protocol's own rules, before the first scan rather than after the last
+        encode_line(NodeMessage("survey-check", cfg.node, "wifi", time.time(), (), pos))
+    except ProtocolError as err:
+        print(f"sensdug survey: error: bad position: {err.detail}", file=sys.stderr)
+        return 2
+    agent = _open_agent(cfg, "sensdug survey")
+    if agent is None:
+        return 1
     _stop_on_signals(agent.stop_event.set)
-    pos = Position(float(args.x), float(args.y), int(args.floor), args.map)
-    ok = agent.survey(args.scans, pos, drain_timeout_s=args.timeout)
+    ok = agent.survey(args.scans, pos, drain_timeout_s=args.timeout, interval_s=args.interval)
     st = agent.stats
     print(
         f"sensdug survey: {st.scans} scans queued at ({pos.x:g}, {pos.y:g}) floor {pos.floor} "
         f"map {pos.map}; acked {st.acked}, still queued {len(agent.outbox)}"
+        + (", DISK FULL" if agent.outbox.disk_full else "")
     )
     return 0 if ok else 1
 
@@ -176,35 +251,89 @@ def _stop_on_signals(stop: Callable[[], None]) -> None:
     signal.signal(signal.SIGINT, handler)
 
 
+def _number(low: float, high: float, what: str, kind: type = float) -> Callable[[str], Any]:
+    """An argparse type: a finite ``kind`` within [low, high] (nan, inf and huge values
+    are refused at the start, not after the scans)."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not (math.isfinite(value) and low <= value <= high):
+            raise argparse.ArgumentTypeError(
+                f"expected {what} in [{low:g}, {high:g}], got {text!r}"
+            )
+        return value
+
+    return parse
+
+
 def _common_agent_flags(s: argparse.ArgumentParser) -> None:
-    s.add_argument("--config", help="TOML file (systemd/sensdug.toml documents every key)")
-    s.add_argument("--konsens", help="KONSENS HOST:PORT (default 127.0.0.1:7447)")
-    s.add_argument("--node", help="node id (default: the host name)")
-    s.add_argument("--iface", help="WiFi interface (default wlan0)")
-    s.add_argument("--interval", type=float, help="seconds between scans (default 10)")
-    s.add_argument("--state-dir", help="outbox directory (default /var/lib/sensdug)")
+    s.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML file; systemd/sensdug.toml documents every key (default: none, flags "
+        "and built-in defaults only)",
+    )
+    s.add_argument("--konsens", metavar="HOST:PORT", help="KONSENS (default: 127.0.0.1:7447)")
+    s.add_argument("--node", metavar="ID", help="node id (default: the host name)")
+    s.add_argument("--iface", metavar="IF", help="WiFi interface (default: wlan0)")
+    s.add_argument(
+        "--state-dir",
+        metavar="DIR",
+        help="directory of the outbox, writable by this user (default: /var/lib/sensdug)",
+    )
 
 
 def sensdug_parser() -> argparse.ArgumentParser:
     """The ``sensdug`` parser (sub-commands run and survey)."""
-    p = argparse.ArgumentParser(prog="sensdug", description="the RFKON sensor-node agent")
-    p.add_argument("--log-level", default="info", help="debug, info, warning, error")
-    sub = p.add_subparsers(dest="command", required=True)
+    p = _Parser(prog="sensdug", description="the RFKON sensor-node agent")
+    _add_common_flags(p, "sensdug")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     r = sub.add_parser("run", help="scan periodically and forward every scan to KONSENS")
     _common_agent_flags(r)
+    r.add_argument(
+        "--interval",
+        type=float,
+        metavar="S",
+        help="seconds between scans (default: 10, or the config's interval_s)",
+    )
     r.set_defaults(func=_sensdug_run)
     s = sub.add_parser("survey", help="send K scans tagged with a known position, then exit")
     _common_agent_flags(s)
-    s.add_argument("--x", type=float, required=True, help="position x (m)")
-    s.add_argument("--y", type=float, required=True, help="position y (m)")
-    s.add_argument("--floor", type=int, default=0)
-    s.add_argument("--map", default="default", help="map id (default 'default')")
-    s.add_argument("--scans", type=int, required=True, help="number of scans K")
+    coord = _number(-MAX_ABS_COORD_M, MAX_ABS_COORD_M, "a finite number of metres")
+    s.add_argument("--x", type=coord, required=True, metavar="M", help="position x (m)")
+    s.add_argument("--y", type=coord, required=True, metavar="M", help="position y (m)")
+    s.add_argument(
+        "--floor",
+        type=_number(-MAX_FLOOR, MAX_FLOOR, "a floor number", int),
+        default=0,
+        metavar="F",
+        help="floor number (default: 0)",
+    )
+    s.add_argument("--map", default="default", metavar="ID", help="map id (default: default)")
+    s.add_argument(
+        "--scans",
+        type=_number(1, 1_000_000, "a number of scans", int),
+        required=True,
+        metavar="K",
+        help="number of scans K",
+    )
+    s.add_argument(
+        "--interval",
+        type=_number(0, 86_400, "seconds"),
+        default=0.0,
+        metavar="S",
+        help="seconds between survey scans (default: 0, back to back; the config's "
+        "interval_s is for run)",
+    )
     s.add_argument(
         "--timeout",
-        type=float,
+        type=_number(0, 1e9, "seconds"),
         default=300.0,
-        help="seconds to wait for the acks after the last scan (default 300)",
+        metavar="S",
+        help="seconds to wait for the acks after the last scan (default: 300)",
     )
     s.set_defaults(func=_sensdug_survey)
     return p
@@ -217,7 +346,7 @@ def sensdug_main(argv: list[str] | None = None) -> int:
 
 def _dispatch(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str) -> int:
     args = parser.parse_args(argv)
-    _setup_logging(args.log_level, prog)
+    _setup_logging(args, prog)
     try:
         return int(args.func(args))
     except ConfigError as err:

@@ -103,6 +103,8 @@ class Outbox:
         self._full = False
         self._acked: set[str] = set()  # acknowledged, delete not yet written (disk full)
         try:
+            if self.path.parent.exists() and not self.path.parent.is_dir():
+                raise NotADirectoryError(20, "not a directory", str(self.path.parent))
             self.path.parent.mkdir(parents=True, exist_ok=True)
             db = self._db()
             db.executescript(_SCHEMA)
@@ -397,5 +399,5 @@ class Outbox:
 def _reason(err: BaseException) -> str:
     """The OS's or SQLite's reason, without the exception's class name."""
     if isinstance(err, OSError) and err.strerror:
-        return err.strerror
+        return f"{err.filename}: {err.strerror}" if err.filename else err.strerror
     return str(err)

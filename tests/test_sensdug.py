@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -465,7 +466,8 @@ def test_survey_cli_tags_every_scan(
     fake_iw.program(dump=[SIX])
     with KonsensInThread(konsens_config(mongo_server, mongo_db)) as k:
         conf = tmp_path / "sensdug.toml"
-        conf.write_text('[sensdug]\nnode = "robot1"\nscan_mode = "dump"\ninterval_s = 0.01\n')
+        # interval_s is run's: a survey scans back to back (3 scans used to take 2 intervals)
+        conf.write_text('[sensdug]\nnode = "robot1"\nscan_mode = "dump"\ninterval_s = 3600\n')
         r = subprocess.run(
             [*SENSDUG, "survey", "--config", str(conf), "--x", "4", "--y", "5", "--floor", "2",
              "--map", "hall", "--scans", "3", "--state-dir", str(tmp_path / "s"),
@@ -489,8 +491,6 @@ SYSTEMD = Path(__file__).resolve().parent.parent / "systemd"
 
 def _uncommented(text: str) -> str:
     """The example config with every commented-out key and table switched on."""
-    import re
-
     return re.sub(r"^# (\[[a-z.]+\]$|[a-z_0-9-]+ = )", r"\1", text, flags=re.MULTILINE)
 
 
@@ -547,9 +547,14 @@ def test_sensdug_run_cli_until_sigterm(
             wait_for(lambda: "WATCHDOG=1" in notify.fields(), what="WATCHDOG=1")
         finally:
             proc.send_signal(signal.SIGTERM)
-            _, err = proc.communicate(timeout=60)
+            out, err = proc.communicate(timeout=60)
             notify.close()
         assert proc.returncode == 0, err
+        summary = re.fullmatch(r"sensdug run: stopped; scans (\d+), sent (\d+), acked (\d+), "
+                               r"rejected 0, queued (\d+), dropped 0\n", out)  # fmt: skip
+        assert summary is not None, out  # the summary line on stop
+        scans, sent, acked, queued = map(int, summary.groups())
+        assert scans == acked + queued and sent >= acked >= 5
         fields = notify.fields()
         ready = fields.index("READY=1")
         assert fields[ready + 1].startswith("STATUS=node cli-node"), fields[:3]
@@ -658,3 +663,120 @@ def test_full_disk_is_a_state_and_the_outbox_drains_when_konsens_returns(
         print(f"full disk: {len(stored)} stored; {agent.status()}")
     finally:
         notify.close()
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def one_line_error(r: subprocess.CompletedProcess[str]) -> str:
+    """The stderr of a refused command: exactly one line, no traceback."""
+    assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("flags", "words"),
+    [
+        (["--x", "nan"], "argument --x: expected a finite number of metres"),
+        (["--x", "inf"], "argument --x: expected a finite number of metres"),
+        (["--y=-inf"], "argument --y: expected a finite number of metres"),
+        (["--x", "1e300"], "argument --x: expected a finite number of metres in [-1e+06, 1e+06]"),
+        (["--y", "nan"], "argument --y: expected a finite number"),
+        (["--floor", "5000"], "argument --floor: expected a floor number in [-1000, 1000]"),
+        (["--floor", "1.5"], "argument --floor: expected a floor number"),
+        (["--scans", "0"], "argument --scans: expected a number of scans in [1, "),
+        (["--timeout", "nan"], "argument --timeout: expected seconds"),
+        (["--interval", "inf"], "argument --interval: expected seconds"),
+        (["--map", ""], "bad position: pos.map must not be empty"),
+    ],
+)
+def test_survey_refuses_bad_arguments_before_any_scan(
+    flags: list[str], words: str, fake_iw: FakeIw, tmp_path: Path
+) -> None:
+    """`--x nan` used to scan 8 times, then fail to encode (a traceback)."""
+    argv = [*SENSDUG, "survey", "--x", "1", "--y", "2", "--scans", "8", "--state-dir",
+            str(tmp_path / "s"), "--konsens", f"127.0.0.1:{free_port()}", *flags]  # fmt: skip
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=60)  # the last wins
+    line = one_line_error(r)
+    assert line.startswith("sensdug survey: error: ") and words in line, line
+    assert r.returncode == 2 and fake_iw.calls() == []  # refused up front: no scan
+
+
+def test_survey_on_an_unusable_state_dir_is_a_one_line_error(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("")
+    for state, why in ((tmp_path / "file", "not a directory"),
+                       (Path("/proc/nope/state"), "No such file or directory")):  # fmt: skip
+        r = subprocess.run([*SENSDUG, "survey", "--x", "1", "--y", "2", "--scans", "1",
+                            "--state-dir", str(state)], capture_output=True, text=True,
+                           timeout=60)  # fmt: skip
+        line = one_line_error(r)
+        assert r.returncode == 1
+        assert f"cannot open the outbox {state}/outbox.sqlite3" in line and why in line, line
+
+
+def test_survey_as_a_plain_user_on_the_default_state_dir(tmp_path: Path) -> None:
+    """A non-root user without --state-dir gets /var/lib/sensdug: Permission denied, one
+    line. As root the child drops to nobody (65534) after importing what it needs."""
+    default = Path(SensdugConfig().state_dir)
+    root = os.geteuid() == 0
+    drop = "os.setgroups([]); os.setgid(65534); os.setuid(65534)" if root else "pass"
+    if not root and os.access(default if default.exists() else default.parent, os.W_OK):
+        pytest.skip(f"{default} is writable by this user")
+    code = ("import os, sensdug.cli as c, sensdug.agent\nc.sensdug_parser().format_help()\n"
+            f"{drop}\nraise SystemExit(c.sensdug_main())")  # fmt: skip
+    r = subprocess.run([sys.executable, "-c", code, "survey", "--x", "1", "--y", "2",
+                        "--scans", "1"], capture_output=True, text=True, timeout=60,
+                       cwd=tmp_path)  # fmt: skip
+    line = one_line_error(r)
+    assert f"cannot open the outbox {default}/outbox.sqlite3" in line, line
+    assert "Permission denied" in line and "--state-dir" in line, line
+
+
+@pytest.mark.parametrize("prog", ["sensdug", "konsens"])
+def test_version_log_level_and_verbose_before_the_sub_command(prog: str) -> None:
+    """One convention on haskond, sensdug and konsens: --version, --log-level LEVEL and
+    -v/--verbose (= debug) before the sub-command; --log-level keeps its old spelling."""
+    from haskond import __version__
+    from sensdug.cli import konsens_parser, sensdug_parser
+
+    main = [sys.executable, "-c", f"from sensdug.cli import {prog}_main as m; "
+            "raise SystemExit(m())"]  # fmt: skip
+    r = subprocess.run([*main, "--version"], capture_output=True, text=True, timeout=60)
+    assert (r.returncode, r.stdout.strip()) == (0, f"{prog} {__version__}")
+    parser = sensdug_parser() if prog == "sensdug" else konsens_parser()[0]
+    sub = ["run"] if prog == "sensdug" else ["serve"]
+    assert parser.parse_args(["-v", *sub]).verbose == 1
+    assert parser.parse_args(["--verbose", *sub]).verbose == 1
+    assert parser.parse_args(["--log-level", "warning", *sub]).log_level == "warning"
+    assert parser.parse_args(sub).log_level == "info"
+    r = subprocess.run([*main, "--log-level", "loud", *sub], capture_output=True, text=True,
+                       timeout=60)  # fmt: skip
+    assert "invalid choice: 'loud'" in one_line_error(r)
+
+
+def test_every_flag_has_help_with_its_default() -> None:
+    import argparse
+
+    from sensdug.cli import konsens_parser, sensdug_parser
+
+    kparser, ksub = konsens_parser()
+    parsers = {"sensdug": sensdug_parser(), "konsens": kparser,
+               "konsens serve": ksub.choices["serve"]}  # fmt: skip
+    sparser = parsers["sensdug"]
+    for action in sparser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            parsers.update({f"sensdug {k}": v for k, v in action.choices.items()})
+    missing = []
+    for name, parser in parsers.items():
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction | argparse._HelpAction):
+                continue
+            if isinstance(a, argparse._VersionAction) or a.required:
+                ok = bool(a.help)
+            else:
+                ok = bool(a.help) and "(default: " in a.help
+            if not ok:
+                missing.append(f"{name} {a.option_strings[0]}")
+    assert missing == []
