@@ -5,12 +5,14 @@ agent killed between MongoDB's write and the ack."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
 import re
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import threading
@@ -611,6 +613,63 @@ def test_outbox_on_sqlite_full_drops_the_oldest_instead_of_raising(tmp_path: Pat
     assert kept == [f"m{i:03d}" for i in range(120 - len(kept), 120)]  # the newest
     assert box.stats.disk_full >= 1
     assert box.remove(kept) == len(kept) and len(box) == 0
+    box.close()
+
+
+def fill(path: Path) -> None:
+    """Write ``path`` until the file system has not one byte left (another process's
+    log, say)."""
+    with path.open("ab", buffering=0) as f:
+        for chunk in (65536, 4096, 1):
+            with contextlib.suppress(OSError):
+                while True:
+                    f.write(b"\0" * chunk)
+
+
+def test_disk_filled_by_another_process_loses_counted_lines_and_keeps_acks(
+    small_disk: Path,
+) -> None:
+    """Not one byte left and the WAL pinned by a reader: a new line cannot be written
+    (put False, counted in lost) and acknowledged lines cannot be deleted (kept in memory:
+    not resent, not counted as queued). Space back: the deletes are written, the state
+    ends."""
+    path = small_disk / "outbox.sqlite3"
+    box = Outbox(path, max_bytes=10_000_000)
+    for i in range(10):
+        assert box.put(f"m{i}", LINE_1001)
+    reader = sqlite3.connect(path)  # an open read transaction: the WAL cannot restart
+    reader.execute("BEGIN")
+    reader.execute("SELECT COUNT(*) FROM outbox").fetchone()
+    fill(small_disk / "log1")
+    n = 10
+    while not box.disk_full and n < 500:  # until the WAL's own slack is used up
+        assert box.put(f"m{n}", LINE_1001)  # (the last in the reserve given up)
+        n += 1
+    assert box.disk_full and not box.reserve_path.exists()
+    fill(small_disk / "log2")
+    while box.put(f"m{n}", LINE_1001) and n < 1000:
+        n += 1
+    assert box.stats.lost == 1 and box.disk_full
+    oldest = [e.msg_id for e in box.peek(2)]
+    queued = len(box)
+    assert box.remove([*oldest, "nope"]) == 2
+    assert len(box) == queued - 2 and box.disk_full
+    assert set(oldest).isdisjoint(e.msg_id for e in box.peek(1000))  # not resent
+    look = sqlite3.connect(path)  # what is committed: the deletes could not be written
+    assert look.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] == queued
+    look.close()
+    reader.rollback()
+    reader.close()
+    (small_disk / "log1").unlink()
+    (small_disk / "log2").unlink()
+    assert box.put("last", LINE_1001)  # writes the waiting deletes, then leaves the state
+    assert not box.disk_full and box.reserve_path.exists()
+    ids = [e.msg_id for e in box.peek(1000)]
+    assert set(oldest).isdisjoint(ids) and ids[-1] == "last" and len(ids) == len(box)
+    check = sqlite3.connect(path)
+    assert check.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] == len(box)  # deleted
+    check.close()
+    assert box.stats.disk_full == 1
     box.close()
 
 
