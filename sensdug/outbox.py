@@ -20,6 +20,7 @@ other SQLite failure is raised as :class:`OutboxError`.
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import os
 import sqlite3
@@ -104,7 +105,7 @@ class Outbox:
         self._acked: set[str] = set()  # acknowledged, delete not yet written (disk full)
         try:
             if self.path.parent.exists() and not self.path.parent.is_dir():
-                raise NotADirectoryError(20, "not a directory", str(self.path.parent))
+                raise NotADirectoryError(errno.ENOTDIR, "not a directory", str(self.path.parent))
             self.path.parent.mkdir(parents=True, exist_ok=True)
             db = self._db()
             db.executescript(_SCHEMA)
@@ -373,7 +374,8 @@ class Outbox:
     def peek(self, n: int, after_seq: int = 0) -> list[OutboxEntry]:
         """The oldest ``n`` entries with ``seq > after_seq``, oldest first (acknowledged
         entries awaiting their delete left out)."""
-        acked = set(self._acked)
+        with self._lock:  # put() may change the set meanwhile (another thread)
+            acked = set(self._acked)
         try:
             rows = (
                 self._db()
