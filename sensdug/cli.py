@@ -48,6 +48,7 @@ def _add_common_flags(p: argparse.ArgumentParser, prog: str) -> None:
     p.add_argument("--version", action="version", version=f"{prog} {__version__}")
     p.add_argument(
         "--log-level",
+        type=str.lower,  # INFO was accepted before the choices
         choices=LOG_LEVELS,
         default="info",
         help="log messages of this level and above (default: info)",

@@ -773,6 +773,9 @@ def test_survey_on_an_unusable_state_dir_is_a_one_line_error(tmp_path: Path) -> 
         line = one_line_error(r)
         assert r.returncode == 1
         assert f"cannot open the outbox {state}/outbox.sqlite3" in line and why in line, line
+    r = subprocess.run([*SENSDUG, "run", "--state-dir", str(tmp_path / "file")],
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 1 and "sensdug run: error: cannot open the outbox" in one_line_error(r)
 
 
 def test_survey_as_a_plain_user_on_the_default_state_dir(tmp_path: Path) -> None:
@@ -809,6 +812,7 @@ def test_version_log_level_and_verbose_before_the_sub_command(prog: str) -> None
     assert parser.parse_args(["-v", *sub]).verbose == 1
     assert parser.parse_args(["--verbose", *sub]).verbose == 1
     assert parser.parse_args(["--log-level", "warning", *sub]).log_level == "warning"
+    assert parser.parse_args(["--log-level", "DEBUG", *sub]).log_level == "debug"
     assert parser.parse_args(sub).log_level == "info"
     r = subprocess.run([*main, "--log-level", "loud", *sub], capture_output=True, text=True,
                        timeout=60)  # fmt: skip
@@ -839,3 +843,21 @@ def test_every_flag_has_help_with_its_default() -> None:
             if not ok:
                 missing.append(f"{name} {a.option_strings[0]}")
     assert missing == []
+
+
+def test_verbose_means_debug(fake_iw: FakeIw, tmp_path: Path) -> None:
+    """-v shows the scanner's debug lines (a busy radio retried); --log-level info not."""
+    from test_scanner import BUSY
+
+    def survey(*top: str) -> str:
+        done = len(fake_iw.calls())  # the fake's steps count every call so far
+        fake_iw.program(trigger=[SIX] * done + [BUSY, SIX])
+        r = subprocess.run([*SENSDUG, *top, "survey", "--x", "1", "--y", "2", "--scans", "1",
+                            "--timeout", "0", "--state-dir", str(tmp_path / "s"),
+                            "--konsens", f"127.0.0.1:{free_port()}"],
+                           capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert "1 scans queued" in r.stdout, r.stderr
+        return r.stderr
+
+    assert "busy" in survey("-v") and "DEBUG" in survey("--verbose")
+    assert "busy" not in survey("--log-level", "info")
