@@ -12,6 +12,10 @@
   ``db_unavailable`` and any connection failure wait a capped exponential backoff with
   jitter (:class:`Backoff`, seeded RNG injectable) and send the same lines again; KONSENS
   stores a resent ``msg_id`` once.
+
+Neither loop dies of the outbox: a full disk is the outbox's state (``docs/sensdug.md``),
+a message it cannot take is counted (``stats.not_queued``), any other outbox failure is
+logged, counted (``stats.outbox_errors``) and retried.
 """
 
 from __future__ import annotations
