@@ -202,6 +202,15 @@ MUTATIONS = (
         "RadioMap accepts negative detection counts",
         ("tests/test_radiomap.py",),
     ),
+    # --- sensdug ---
+    Mutation(
+        "outbox-duplicate-bytes-counted",
+        "sensdug/outbox.py",
+        r"if trim is None:  # already queued\n(\s*)return True",
+        r"if trim is None:  # already queued\n\1self._bytes += len(line)\n\1return True",
+        "the outbox counts the bytes of an ignored duplicate msg_id (drops an old line early)",
+        ("tests/test_sensdug.py",),
+    ),
 )
 
 

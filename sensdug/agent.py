@@ -12,6 +12,10 @@
   ``db_unavailable`` and any connection failure wait a capped exponential backoff with
   jitter (:class:`Backoff`, seeded RNG injectable) and send the same lines again; KONSENS
   stores a resent ``msg_id`` once.
+
+Neither loop dies of the outbox: a full disk is the outbox's state (``docs/sensdug.md``),
+a message it cannot take is counted (``stats.not_queued``), any other outbox failure is
+logged, counted (``stats.outbox_errors``) and retried.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from haskond.scanner import ScanError, Scanner
 from haskond.service import Notifier
 from haskond.wifi import Scan
 from sensdug.config import SensdugConfig, parse_host_port
-from sensdug.outbox import Outbox
+from sensdug.outbox import Outbox, OutboxError
 from sensdug.protocol import (
     DO_NOT_RESEND,
     MAX_READINGS,
@@ -51,6 +55,7 @@ log = logging.getLogger(__name__)
 
 OUTBOX_FILE = "outbox.sqlite3"
 MAX_ACK_BYTES = 4096
+SURVEY_RETRY_S = 0.5  # after a failed survey scan: not a tight loop on a busy radio
 STOP_WAIT_S = 5.0  # under systemd's TimeoutStopSec (20 s in systemd/sensdug.service)
 
 
@@ -80,7 +85,7 @@ class Backoff:
 class AgentStats:
     """Counters of an :class:`Agent`."""
 
-    scans: int = 0  # scans that became a message
+    scans: int = 0  # scans queued as a message
     scan_failures: int = 0  # scans that raised ScanError
     skipped_readings: int = 0  # BSS records left out (no dBm, out of range, no freq)
     sent: int = 0  # lines written to KONSENS (resends included)
@@ -90,6 +95,8 @@ class AgentStats:
     connects: int = 0
     connect_failures: int = 0
     disconnects: int = 0  # sessions that ended with an error
+    not_queued: int = 0  # scans that became a message the outbox could not take
+    outbox_errors: int = 0  # outbox read/write failures (other than a full disk)
 
 
 def message_from_scan(
@@ -205,10 +212,33 @@ class Agent:
         return self._put(msg, line)
 
     def _put(self, msg: NodeMessage, line: bytes) -> bool:
-        self.outbox.put(msg.msg_id, line)
+        """Into the outbox; False (counted, logged by the outbox or here) when it could
+        not take the line: the disk is full even after dropping, or SQLite failed."""
+        try:
+            queued = self.outbox.put(msg.msg_id, line)
+        except OutboxError as err:
+            self.stats.outbox_errors += 1
+            log.error("scan not queued: %s", err)
+            queued = False
+        if not queued:
+            self.stats.not_queued += 1
+            return False
         self.stats.scans += 1
         self._queued.set()
         return True
+
+    def status(self) -> str:
+        """One line of counters (systemd STATUS=, the summary on stop)."""
+        st, box = self.stats, self.outbox
+        text = (
+            f"scans {st.scans}, sent {st.sent}, acked {st.acked}, rejected {st.rejected}, "
+            f"queued {len(box)}, dropped {box.stats.dropped_total}"
+        )
+        if st.not_queued:
+            text += f", not queued {st.not_queued}"
+        if st.scan_failures:
+            text += f", scan failures {st.scan_failures}"
+        return text + (", DISK FULL" if box.disk_full else "")
 
     def run(self) -> None:
         """Scan every ``interval_s`` until :meth:`stop`; READY=1 once the outbox is open
@@ -222,10 +252,7 @@ class Agent:
             while not self.stop_event.is_set():
                 self.scan_once()
                 self._watchdog()
-                self._notifier.status(
-                    f"scans {self.stats.scans}, acked {self.stats.acked}, queued "
-                    f"{len(self.outbox)}, dropped {self.outbox.stats.dropped_total}"
-                )
+                self._notifier.status(self.status())
                 next_t += self.cfg.interval_s
                 delay = next_t - time.monotonic()
                 if delay < 0:  # scans take longer than the interval: no catch-up burst
@@ -246,22 +273,31 @@ class Agent:
         if self._sender is not None and self._sender.is_alive():
             self._notifier.watchdog()
 
-    def survey(self, n_scans: int, pos: Position, drain_timeout_s: float = 300.0) -> bool:
-        """Queue ``n_scans`` scans tagged ``pos`` (failed scans are retried), then wait
-        until the outbox is empty; True when it drained within ``drain_timeout_s``."""
+    def survey(
+        self,
+        n_scans: int,
+        pos: Position,
+        drain_timeout_s: float = 300.0,
+        interval_s: float = 0.0,
+    ) -> bool:
+        """Queue ``n_scans`` scans tagged ``pos``, ``interval_s`` apart (0: back to back;
+        failed scans are retried), then wait until the outbox is empty; True when it
+        drained within ``drain_timeout_s``."""
         self.start_sender()
         done = failed = 0
         while done < n_scans and not self.stop_event.is_set():
             if self.scan_once(pos):
                 done += 1
+                pause = interval_s
             else:
                 failed += 1
                 if failed > 2 * n_scans + 5:
                     log.error("survey: %d scans failed; giving up after %d of %d", failed,
                               done, n_scans)  # fmt: skip
                     break
-            if done < n_scans:
-                self.stop_event.wait(self.cfg.interval_s)
+                pause = max(interval_s, SURVEY_RETRY_S)
+            if done < n_scans and pause > 0:
+                self.stop_event.wait(pause)
         ok = self.drain(drain_timeout_s) and done == n_scans
         self.stop()
         return ok
@@ -326,6 +362,11 @@ class Agent:
             self.stats.connects += 1
             try:
                 self._session(sock, backoff)
+            except OutboxError as err:  # before OSError: it is one
+                self.stats.outbox_errors += 1
+                delay = backoff.next_s()
+                log.error("outbox failed (%s); retrying in %.2f s", err, delay)
+                self.stop_event.wait(delay)
             except (OSError, ProtocolError) as err:
                 self.stats.disconnects += 1
                 delay = backoff.next_s()

@@ -5,11 +5,14 @@ agent killed between MongoDB's write and the ack."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
+import re
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import threading
@@ -148,24 +151,39 @@ def test_message_from_scan_skips_what_the_protocol_refuses() -> None:
     assert skipped == 3
 
 
+LINE_1001 = b"x" * 1000 + b"\n"  # 65 of them fit in 65,536 bytes (65,065), 66 do not
+
+
 def test_outbox_is_durable_bounded_and_drops_the_oldest(tmp_path: Path) -> None:
     path = tmp_path / "o.sqlite3"
     box = Outbox(path, max_bytes=65536)
-    line = b"x" * 1000 + b"\n"
     for i in range(100):
-        box.put(f"m{i}", line)
-    box.put("m99", line)  # the same msg_id again: ignored
-    assert box.size_bytes <= 65536
+        box.put(f"m{i}", LINE_1001)
+    assert box.size_bytes == 65 * 1001
     kept = [e.msg_id for e in box.peek(1000)]
-    assert kept == [f"m{i}" for i in range(100 - len(kept), 100)]  # the newest survive
-    assert box.stats.dropped == 100 - len(kept) > 0
+    assert kept == [f"m{i}" for i in range(35, 100)]  # exactly the 35 oldest dropped
+    assert box.stats.dropped == 35
     assert box.remove(["m99", "nope"]) == 1
     box.close()
     again = Outbox(path, max_bytes=65536)  # reopened, as after a reboot
     assert [e.msg_id for e in again.peek(1000)] == kept[:-1]
-    assert again.stats.dropped_total == 100 - len(kept)
+    assert again.stats.dropped_total == 35 and again.size_bytes == 64 * 1001
     assert again.peek(2, after_seq=again.peek(1)[0].seq)[0].msg_id == kept[1]
     again.close()
+
+
+def test_outbox_ignores_a_duplicate_msg_id_in_its_byte_count(tmp_path: Path) -> None:
+    """65 lines of 1,001 B fill 65,065 of 65,536 B; the same msg_id again is ignored and
+    adds no bytes, so nothing is dropped; the 66th new line drops exactly the oldest."""
+    box = Outbox(tmp_path / "o.sqlite3", max_bytes=65536)
+    for i in range(65):
+        assert box.put(f"m{i}", LINE_1001)
+    assert box.put("m64", LINE_1001)  # a resent scan: already queued
+    assert (box.stats.dropped, box.size_bytes, len(box), box.stats.put) == (0, 65065, 65, 65)
+    assert box.put("m65", LINE_1001)
+    assert (box.stats.dropped, box.size_bytes, len(box)) == (1, 65065, 65)
+    assert box.peek(1)[0].msg_id == "m1"
+    box.close()
 
 
 @pytest.mark.parametrize(
@@ -450,7 +468,8 @@ def test_survey_cli_tags_every_scan(
     fake_iw.program(dump=[SIX])
     with KonsensInThread(konsens_config(mongo_server, mongo_db)) as k:
         conf = tmp_path / "sensdug.toml"
-        conf.write_text('[sensdug]\nnode = "robot1"\nscan_mode = "dump"\ninterval_s = 0.01\n')
+        # interval_s is run's: a survey scans back to back (3 scans used to take 2 intervals)
+        conf.write_text('[sensdug]\nnode = "robot1"\nscan_mode = "dump"\ninterval_s = 3600\n')
         r = subprocess.run(
             [*SENSDUG, "survey", "--config", str(conf), "--x", "4", "--y", "5", "--floor", "2",
              "--map", "hall", "--scans", "3", "--state-dir", str(tmp_path / "s"),
@@ -474,8 +493,6 @@ SYSTEMD = Path(__file__).resolve().parent.parent / "systemd"
 
 def _uncommented(text: str) -> str:
     """The example config with every commented-out key and table switched on."""
-    import re
-
     return re.sub(r"^# (\[[a-z.]+\]$|[a-z_0-9-]+ = )", r"\1", text, flags=re.MULTILINE)
 
 
@@ -532,9 +549,14 @@ def test_sensdug_run_cli_until_sigterm(
             wait_for(lambda: "WATCHDOG=1" in notify.fields(), what="WATCHDOG=1")
         finally:
             proc.send_signal(signal.SIGTERM)
-            _, err = proc.communicate(timeout=60)
+            out, err = proc.communicate(timeout=60)
             notify.close()
         assert proc.returncode == 0, err
+        summary = re.fullmatch(r"sensdug run: stopped; scans (\d+), sent (\d+), acked (\d+), "
+                               r"rejected 0, queued (\d+), dropped 0\n", out)  # fmt: skip
+        assert summary is not None, out  # the summary line on stop
+        scans, sent, acked, queued = map(int, summary.groups())
+        assert scans == acked + queued and sent >= acked >= 5
         fields = notify.fields()
         ready = fields.index("READY=1")
         assert fields[ready + 1].startswith("STATUS=node cli-node"), fields[:3]
@@ -547,3 +569,295 @@ def test_sensdug_run_cli_until_sigterm(
         assert len(ids) == len(set(ids)) == len(fake_iw.calls())  # one message per iw scan
         with mongo_server.client() as c:
             assert {d["node"] for d in c[mongo_db][WIFI].find()} == {"cli-node"}
+
+
+# --------------------------------------------------------------------------- full disk
+
+
+def big_scan(n_aps: int = 200) -> Scan:
+    """A scan whose message line is about 25 kB (long SSIDs), to fill a disk quickly."""
+    return Scan(0.0, time.time(), "wlan0", tuple(
+        BSS(f"aa:bb:cc:dd:{i // 256:02x}:{i % 256:02x}", f"s{i:03d}" + "x" * 60, 2412.0,
+            -30.0 - i % 80) for i in range(n_aps)
+    ))  # fmt: skip
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Iterator[Path]:
+    """A real 1 MiB file system: a tmpfs mounted at ``tmp_path/small`` (needs root)."""
+    d = tmp_path / "small"
+    d.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a 1 MiB tmpfs for the full-disk test needs root")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m,mode=0700", "tmpfs", str(d)],
+                       capture_output=True, text=True, timeout=30)  # fmt: skip
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip() or r.returncode}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True, timeout=30)
+
+
+def test_outbox_on_sqlite_full_drops_the_oldest_instead_of_raising(tmp_path: Path) -> None:
+    """SQLITE_FULL staged without a mount: the writing connection may grow the database
+    to 40 pages (PRAGMA max_page_count). put() used to raise (its ROLLBACK after SQLite's
+    own rollback hid the error as "cannot rollback - no transaction is active")."""
+    box = Outbox(tmp_path / "o.sqlite3", max_bytes=10_000_000)
+    box._db().execute("PRAGMA max_page_count = 40")  # this thread's connection: put's
+    line = b"y" * 3000 + b"\n"
+    results = [box.put(f"m{i:03d}", line) for i in range(120)]
+    assert all(results)  # each new line took the place of old ones
+    kept = [e.msg_id for e in box.peek(1000)]
+    assert box.stats.dropped == 120 - len(kept) > 0 and box.stats.lost == 0
+    assert kept == [f"m{i:03d}" for i in range(120 - len(kept), 120)]  # the newest
+    assert box.stats.disk_full >= 1
+    assert box.remove(kept) == len(kept) and len(box) == 0
+    box.close()
+
+
+def fill(path: Path) -> None:
+    """Write ``path`` until the file system has not one byte left (another process's
+    log, say)."""
+    with path.open("ab", buffering=0) as f:
+        for chunk in (65536, 4096, 1):
+            with contextlib.suppress(OSError):
+                while True:
+                    f.write(b"\0" * chunk)
+
+
+def test_disk_filled_by_another_process_loses_counted_lines_and_keeps_acks(
+    small_disk: Path,
+) -> None:
+    """Not one byte left and the WAL pinned by a reader: a new line cannot be written
+    (put False, counted in lost) and acknowledged lines cannot be deleted (kept in memory:
+    not resent, not counted as queued). Space back: the deletes are written, the state
+    ends."""
+    path = small_disk / "outbox.sqlite3"
+    box = Outbox(path, max_bytes=10_000_000)
+    for i in range(10):
+        assert box.put(f"m{i}", LINE_1001)
+    reader = sqlite3.connect(path)  # an open read transaction: the WAL cannot restart
+    reader.execute("BEGIN")
+    reader.execute("SELECT COUNT(*) FROM outbox").fetchone()
+    fill(small_disk / "log1")
+    n = 10
+    while not box.disk_full and n < 500:  # until the WAL's own slack is used up
+        assert box.put(f"m{n}", LINE_1001)  # (the last in the reserve given up)
+        n += 1
+    assert box.disk_full and not box.reserve_path.exists()
+    fill(small_disk / "log2")
+    while box.put(f"m{n}", LINE_1001) and n < 1000:
+        n += 1
+    assert box.stats.lost == 1 and box.disk_full
+    oldest = [e.msg_id for e in box.peek(2)]
+    queued = len(box)
+    assert box.remove([*oldest, "nope"]) == 2
+    assert len(box) == queued - 2 and box.disk_full
+    assert set(oldest).isdisjoint(e.msg_id for e in box.peek(1000))  # not resent
+    look = sqlite3.connect(path)  # what is committed: the deletes could not be written
+    assert look.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] == queued
+    look.close()
+    reader.rollback()
+    reader.close()
+    (small_disk / "log1").unlink()
+    (small_disk / "log2").unlink()
+    assert box.put("last", LINE_1001)  # writes the waiting deletes, then leaves the state
+    assert not box.disk_full and box.reserve_path.exists()
+    ids = [e.msg_id for e in box.peek(1000)]
+    assert set(oldest).isdisjoint(ids) and ids[-1] == "last" and len(ids) == len(box)
+    check = sqlite3.connect(path)
+    assert check.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] == len(box)  # deleted
+    check.close()
+    assert box.stats.disk_full == 1
+    box.close()
+
+
+def test_full_disk_is_a_state_and_the_outbox_drains_when_konsens_returns(
+    small_disk: Path,
+    fake_iw: FakeIw,
+    mongo_server: MongoServer,
+    mongo_db: str,
+    tmp_path: Path,
+    running: list[Running],
+    caplog: pytest.LogCaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The state dir on a real 1 MiB tmpfs, KONSENS down: scans fill the disk; the agent
+    keeps running, says so once (log, STATUS=), drops the oldest messages, counts them;
+    KONSENS back: everything still queued is stored once and the outbox drains."""
+    from haskond.service import Notifier
+
+    port = free_port()
+    notify = NotifySocket(tmp_path / "notify.sock")
+    monkeypatch.setenv("NOTIFY_SOCKET", str(notify.path))  # systemd-python reads it there
+    ids = (f"n1-{i:05d}" for i in range(100_000))
+    agent = Agent(
+        agent_config(tmp_path, port, state_dir=str(small_disk)),
+        rng=random.Random(8),
+        notifier=Notifier(),
+        new_msg_id=lambda: next(ids),
+    )
+    try:
+        caplog.set_level("WARNING", logger="sensdug.outbox")
+        for _ in range(60):  # ~25 kB each: about twice what the disk holds
+            assert agent.enqueue_scan(big_scan())
+        assert agent.outbox.disk_full and agent.outbox.stats.dropped > 0
+        running.append(Running(agent))  # the scan loop on a full disk (fake iw scans)
+        scans = agent.stats.scans
+        wait_for(lambda: agent.stats.scans >= scans + 5, what="5 scans on the full disk")
+        wait_for(lambda: any("DISK FULL" in f for f in notify.fields()), what="STATUS=")
+        assert running[0].thread.is_alive()
+        with KonsensInThread(konsens_config(mongo_server, mongo_db, listen=f"127.0.0.1:{port}")):
+            wait_for(lambda: agent.stats.acked >= agent.stats.scans - agent.outbox.stats.dropped,
+                     what="every queued message acknowledged")  # fmt: skip
+            running[0].stop()
+            drain(agent)
+        stored = stored_ids(mongo_server, mongo_db)
+        queued = agent.stats.scans - agent.outbox.stats.dropped
+        assert len(stored) == len(set(stored)) == queued > 0
+        assert f"n1-{agent.stats.scans + agent.stats.not_queued - 1:05d}" in stored  # newest
+        full_warnings = [r for r in caplog.records if "disk is full" in r.getMessage()]
+        assert len(full_warnings) == agent.outbox.stats.disk_full == 1  # logged once
+        print(f"full disk: {len(stored)} stored; {agent.status()}")
+    finally:
+        notify.close()
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def one_line_error(r: subprocess.CompletedProcess[str]) -> str:
+    """The stderr of a refused command: exactly one line, no traceback."""
+    assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("flags", "words"),
+    [
+        (["--x", "nan"], "argument --x: expected a finite number of metres"),
+        (["--x", "inf"], "argument --x: expected a finite number of metres"),
+        (["--y=-inf"], "argument --y: expected a finite number of metres"),
+        (["--x", "1e300"], "argument --x: expected a finite number of metres in [-1e+06, 1e+06]"),
+        (["--y", "nan"], "argument --y: expected a finite number"),
+        (["--floor", "5000"], "argument --floor: expected a floor number in [-1000, 1000]"),
+        (["--floor", "1.5"], "argument --floor: expected a floor number"),
+        (["--scans", "0"], "argument --scans: expected a number of scans in [1, "),
+        (["--timeout", "nan"], "argument --timeout: expected seconds"),
+        (["--interval", "inf"], "argument --interval: expected seconds"),
+        (["--map", ""], "bad position: pos.map must not be empty"),
+    ],
+)
+def test_survey_refuses_bad_arguments_before_any_scan(
+    flags: list[str], words: str, fake_iw: FakeIw, tmp_path: Path
+) -> None:
+    """`--x nan` used to scan 8 times, then fail to encode (a traceback)."""
+    argv = [*SENSDUG, "survey", "--x", "1", "--y", "2", "--scans", "8", "--state-dir",
+            str(tmp_path / "s"), "--konsens", f"127.0.0.1:{free_port()}", *flags]  # fmt: skip
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=60)  # the last wins
+    line = one_line_error(r)
+    assert line.startswith("sensdug survey: error: ") and words in line, line
+    assert r.returncode == 2 and fake_iw.calls() == []  # refused up front: no scan
+
+
+def test_survey_on_an_unusable_state_dir_is_a_one_line_error(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("")
+    for state, why in ((tmp_path / "file", "not a directory"),
+                       (Path("/proc/nope/state"), "No such file or directory")):  # fmt: skip
+        r = subprocess.run([*SENSDUG, "survey", "--x", "1", "--y", "2", "--scans", "1",
+                            "--state-dir", str(state)], capture_output=True, text=True,
+                           timeout=60)  # fmt: skip
+        line = one_line_error(r)
+        assert r.returncode == 1
+        assert f"cannot open the outbox {state}/outbox.sqlite3" in line and why in line, line
+    r = subprocess.run([*SENSDUG, "run", "--state-dir", str(tmp_path / "file")],
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 1 and "sensdug run: error: cannot open the outbox" in one_line_error(r)
+
+
+def test_survey_as_a_plain_user_on_the_default_state_dir(tmp_path: Path) -> None:
+    """A non-root user without --state-dir gets /var/lib/sensdug: Permission denied, one
+    line. As root the child drops to nobody (65534) after importing what it needs."""
+    default = Path(SensdugConfig().state_dir)
+    root = os.geteuid() == 0
+    drop = "os.setgroups([]); os.setgid(65534); os.setuid(65534)" if root else "pass"
+    if not root and os.access(default if default.exists() else default.parent, os.W_OK):
+        pytest.skip(f"{default} is writable by this user")
+    code = ("import os, sensdug.cli as c, sensdug.agent\nc.sensdug_parser().format_help()\n"
+            f"{drop}\nraise SystemExit(c.sensdug_main())")  # fmt: skip
+    r = subprocess.run([sys.executable, "-c", code, "survey", "--x", "1", "--y", "2",
+                        "--scans", "1"], capture_output=True, text=True, timeout=60,
+                       cwd=tmp_path)  # fmt: skip
+    line = one_line_error(r)
+    assert f"cannot open the outbox {default}/outbox.sqlite3" in line, line
+    assert "Permission denied" in line and "--state-dir" in line, line
+
+
+@pytest.mark.parametrize("prog", ["sensdug", "konsens"])
+def test_version_log_level_and_verbose_before_the_sub_command(prog: str) -> None:
+    """One convention on haskond, sensdug and konsens: --version, --log-level LEVEL and
+    -v/--verbose (= debug) before the sub-command; --log-level keeps its old spelling."""
+    from haskond import __version__
+    from sensdug.cli import konsens_parser, sensdug_parser
+
+    main = [sys.executable, "-c", f"from sensdug.cli import {prog}_main as m; "
+            "raise SystemExit(m())"]  # fmt: skip
+    r = subprocess.run([*main, "--version"], capture_output=True, text=True, timeout=60)
+    assert (r.returncode, r.stdout.strip()) == (0, f"{prog} {__version__}")
+    parser = sensdug_parser() if prog == "sensdug" else konsens_parser()[0]
+    sub = ["run"] if prog == "sensdug" else ["serve"]
+    assert parser.parse_args(["-v", *sub]).verbose == 1
+    assert parser.parse_args(["--verbose", *sub]).verbose == 1
+    assert parser.parse_args(["--log-level", "warning", *sub]).log_level == "warning"
+    assert parser.parse_args(["--log-level", "DEBUG", *sub]).log_level == "debug"
+    assert parser.parse_args(sub).log_level == "info"
+    r = subprocess.run([*main, "--log-level", "loud", *sub], capture_output=True, text=True,
+                       timeout=60)  # fmt: skip
+    assert "invalid choice: 'loud'" in one_line_error(r)
+
+
+def test_every_flag_has_help_with_its_default() -> None:
+    import argparse
+
+    from sensdug.cli import konsens_parser, sensdug_parser
+
+    kparser, ksub = konsens_parser()
+    parsers = {"sensdug": sensdug_parser(), "konsens": kparser,
+               "konsens serve": ksub.choices["serve"]}  # fmt: skip
+    sparser = parsers["sensdug"]
+    for action in sparser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            parsers.update({f"sensdug {k}": v for k, v in action.choices.items()})
+    missing = []
+    for name, parser in parsers.items():
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction | argparse._HelpAction):
+                continue
+            if isinstance(a, argparse._VersionAction) or a.required:
+                ok = bool(a.help)
+            else:
+                ok = bool(a.help) and "(default: " in a.help
+            if not ok:
+                missing.append(f"{name} {a.option_strings[0]}")
+    assert missing == []
+
+
+def test_verbose_means_debug(fake_iw: FakeIw, tmp_path: Path) -> None:
+    """-v shows the scanner's debug lines (a busy radio retried); --log-level info not."""
+    from test_scanner import BUSY
+
+    def survey(*top: str) -> str:
+        done = len(fake_iw.calls())  # the fake's steps count every call so far
+        fake_iw.program(trigger=[SIX] * done + [BUSY, SIX])
+        r = subprocess.run([*SENSDUG, *top, "survey", "--x", "1", "--y", "2", "--scans", "1",
+                            "--timeout", "0", "--state-dir", str(tmp_path / "s"),
+                            "--konsens", f"127.0.0.1:{free_port()}"],
+                           capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert "1 scans queued" in r.stdout, r.stderr
+        return r.stderr
+
+    assert "busy" in survey("-v") and "DEBUG" in survey("--verbose")
+    assert "busy" not in survey("--log-level", "info")
