@@ -1,29 +1,26 @@
-"""``haskond run``: the live daemon. Threads and a queue around the pure core.
+"""``haskond run``: the live daemon. It wires its parts and runs the core loop.
 
-[IO] Threads (``docs/daemon.md``):
+[IO] The parts (``docs/daemon.md``), each in its own module:
 
-* the DSK reader (:class:`~haskond.serialio.SerialReader`) puts ``DskBytes`` on the queue;
-* the scanner thread runs ``iw`` (:meth:`~haskond.scanner.Scanner.capture`) every
-  ``wifi.scan_interval_s`` and puts the raw ``IwText`` on the queue;
-* paho's network thread hands ``initialpose`` messages to the queue;
-* a map loader thread per reload (SIGHUP, retry) loads the map off the loop;
-* the core loop (the caller's thread, :meth:`Daemon.run`) takes items in order, records the
-  events (``--record``), feeds them to :class:`~haskond.core.Localizer`, publishes poses,
-  keeps the retained status, persists the pose, reloads on SIGHUP and pings the watchdog.
+* :class:`~haskond.inputs.Inputs`: the DSK reader and the scanner threads, feeding the queue;
+* :class:`~haskond.publisher.Publisher`: poses at their rate, the retained status, particles
+  over MQTT, and the hand-off of ``initialpose`` messages from paho's thread to the queue;
+* :class:`~haskond.statestore.StateWriter`: the persisted pose in the state directory;
+* :class:`~haskond.mapsource.MapLoader`: map loads (SIGHUP, retry) off the loop;
+* :mod:`haskond.health`: the counters, the localisation state, the health fields;
+* :class:`~haskond.recorder.RotatingRecorder`: the session log of the consumed events.
 
-The queue is bounded: a full queue drops the newest item and counts it. Signal handlers only
-set flags; the loop wakes at least every :data:`TICK_S`.
+The core loop (the caller's thread, :meth:`Daemon.run`) takes items in order, records the
+events (``--record``), feeds them to :class:`~haskond.core.Localizer`, publishes poses, and
+every :data:`TICK_S` does its housekeeping (status, persistence, watchdog, reload). The
+queue is bounded: a full queue drops the newest item and counts it. Signal handlers only
+set flags.
 """
 
 from __future__ import annotations
 
-import collections
-import contextlib
-import ctypes
 import datetime
 import logging
-import math
-import os
 import queue
 import signal
 import threading
@@ -32,419 +29,52 @@ from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from types import FrameType
-from typing import IO, Any
+from typing import Any
 
 from haskond import __version__
 from haskond.config import Config, changed_keys, parse_config
-from haskond.configspec import redact_uri
 from haskond.core import Localizer, PoseRecord
-from haskond.errors import ConfigError, HaskondError, RadioMapError, ScanError, SessionLogError
+from haskond.errors import ConfigError, SessionLogError
 from haskond.events import DskBytes, Event, MapSwap, PoseReset
+from haskond.health import DaemonStats, LocalizationState, health, status_line
+from haskond.inputs import Inputs
+from haskond.mapsource import MapLoader, MapResult, load_map, map_source
 from haskond.messages import (
     Health,
     InitialPose,
-    Localization,
     MessageError,
     SavedPose,
-    decode_saved,
-    dumps,
-    encode_saved,
     parse_initial_pose,
-    particles_message,
-    pose_message,
     restart_belief,
-    status_offline,
-    status_online,
 )
-from haskond.mqtt import MqttLink, Topics, Will, read_secret
-from haskond.odometry import RobotGeometry
-from haskond.pose import Pose
+from haskond.publisher import Publisher
 from haskond.radiomap import RadioMap
-from haskond.serialio import SerialReader
-from haskond.service import Notifier
-from haskond.sessionlog import RUN_WRITER, SessionWriter
-from haskond.wifi import ScanNotPermitted, raise_for_run
+from haskond.recorder import RotatingRecorder
+from haskond.service import Notifier, limit_arenas, release_memory
+from haskond.sessionlog import RUN_WRITER
+from haskond.statestore import STATE_FILE, StateWriter, read_saved, write_atomic
+
+__all__ = [
+    "Daemon",
+    "DaemonStats",
+    "RotatingRecorder",
+    "load_map",
+    "read_saved",
+    "write_atomic",
+]
 
 log = logging.getLogger(__name__)
 
 QUEUE_SIZE = 4096
 """Items (DSK chunks, scans, initial poses); at 50 Hz frames that is over a minute."""
 TICK_S = 0.1
-SERIAL_COALESCE_S = 0.04
-"""The serial reader gathers bytes for this long after the first one (two DSK frames at 50
-Hz): half as many events for the core, each stamped when its last byte was read."""
 """The loop's housekeeping period (status, persistence, watchdog, reload)."""
-STATE_FILE = "pose.json"
 STATUS_LINE_S = 1.0
-
-
-# --------------------------------------------------------------------------- map source
-
-
-def load_map(cfg: Config) -> RadioMap:
-    """The configured radio map: ``map.file`` (JSON) or KONSENS' MongoDB (lazy import)."""
-    m = cfg.map
-    if m.file:
-        return RadioMap.load(m.file)
-    from haskond.mapstore import load_radio_map  # type: ignore[import-not-found]
-
-    radio_map: RadioMap = load_radio_map(
-        m.mongo_uri, m.mongo_db, floor=m.floor, map_id=m.map_id or None, min_samples=m.min_samples
-    )
-    return radio_map
-
-
-def map_source(cfg: Config) -> str:
-    """The configured map source for logs: the file, or the MongoDB URI without password."""
-    if cfg.map.file:
-        return cfg.map.file
-    return f"{redact_uri(cfg.map.mongo_uri)} {cfg.map.mongo_db}"
-
-
-def limit_arenas(n: int = 2) -> bool:
-    """Cap glibc's malloc arenas (``M_ARENA_MAX``) before threads start: each thread that
-    allocates would otherwise get its own arena and the RSS creeps up. False where
-    unavailable."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        return bool(libc.mallopt(-8, n))  # M_ARENA_MAX
-    except (OSError, AttributeError):
-        return False
-
-
-def release_memory() -> bool:
-    """Give freed heap back to the OS (glibc ``malloc_trim``); False where unavailable.
-
-    Building the measurement model allocates and frees tens of MB of temporaries; glibc
-    keeps that heap mapped, so without a trim the daemon's RSS stays ~25 MB above what it
-    uses (measured with bench/live_load.py). Called after start-up and after a map swap.
-    """
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        return bool(libc.malloc_trim(0))
-    except (OSError, AttributeError):
-        return False
-
-
-# --------------------------------------------------------------------------- state file
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Replace ``path`` with ``text``: temp file in the same directory, fsync, rename, fsync
-    the directory. A crash leaves the old or the new file, never a torn one."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-    dfd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
-
-
-def read_saved(path: Path) -> SavedPose | None:
-    """The persisted pose, or None when absent or unreadable (logged)."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        return None
-    except OSError as err:
-        log.warning("cannot read the saved pose %s: %s", path, err)
-        return None
-    try:
-        return decode_saved(text)
-    except MessageError as err:
-        log.warning("ignoring the saved pose %s: %s", path, err)
-        return None
-
-
-# --------------------------------------------------------------------------- recording
-
-
-class RotatingRecorder:
-    """Session log of the consumed events, rotated by size: ``FILE``, ``FILE.1`` ... ``FILE.keep``.
-
-    Each file is a complete session log (its own header, the same ``meta`` plus ``part``).
-    :meth:`write` returns the event as written (a timestamp may be raised to keep the log
-    monotonic): the core consumes exactly that, so a replay gives the same poses.
-    """
-
-    def __init__(
-        self,
-        path: str | Path,
-        geometry: RobotGeometry,
-        meta: Mapping[str, Any],
-        *,
-        max_bytes: int,
-        keep: int,
-        created: Callable[[], str],
-    ) -> None:
-        self.path = Path(path)
-        self.geometry = geometry
-        self.meta = dict(meta)
-        self.max_bytes = max_bytes
-        self.keep = keep
-        self._created = created
-        self.part = 0
-        self.rotations = 0
-        self._f: IO[str] | None = None
-        self._writer: SessionWriter | None = None
-        self._open()
-
-    def _open(self) -> None:
-        self._f = open(self.path, "w", encoding="utf-8", newline="\n")  # noqa: SIM115
-        self._writer = SessionWriter(
-            self._f, self.geometry, self._created(), {**self.meta, "part": self.part}
-        )
-
-    def write(self, event: Event) -> Event:
-        """Append ``event``; rotate when the file has reached ``max_bytes``."""
-        assert self._writer is not None and self._f is not None
-        written = self._writer.write(event)
-        if self._f.tell() >= self.max_bytes:
-            self.rotate()
-        return written
-
-    def rotate(self) -> None:
-        """Close the current file, shift the old ones up by one, start a new file."""
-        self.close()
-        for k in range(self.keep - 1, 0, -1):
-            src = self.path.with_name(f"{self.path.name}.{k}")
-            if src.exists():
-                os.replace(src, self.path.with_name(f"{self.path.name}.{k + 1}"))
-        os.replace(self.path, self.path.with_name(f"{self.path.name}.1"))
-        self.part += 1
-        self.rotations += 1
-        self._open()
-
-    def close(self) -> None:
-        """Close the current file (idempotent)."""
-        if self._f is not None:
-            self._f.close()
-        self._f = None
-        self._writer = None
-
-
-# --------------------------------------------------------------------------- daemon
 
 
 @dataclass(frozen=True, slots=True)
 class _InitialPoseMsg:
     payload: bytes
-
-
-@dataclass(slots=True)
-class DaemonStats:
-    """Counters of the core loop (shown in the status message)."""
-
-    events: int = 0
-    queue_dropped: int = 0  # scans / initial poses lost to a full queue
-    poses: int = 0  # records the core produced
-    published: int = 0  # pose messages published
-    rate_limited: int = 0  # records not published: within 1/pose_rate_hz of the last one
-    odometry_poses: int = 0  # extrapolated poses published between filter poses
-    offline_replaced: int = 0  # pose messages replaced while the broker was unreachable
-    initialposes: int = 0
-    initialposes_rejected: int = 0
-    map_reloads: int = 0  # maps swapped in
-    map_reload_failures: int = 0
-    reload_requests: int = 0
-    persisted: int = 0
-    persist_failures: int = 0
-    unrecorded_events: int = 0  # events the session log format could not hold
-    scan_thread_errors: int = 0
-    particles_published: int = 0
-    watchdog_pings: int = 0
-
-
-class _ScanThread:
-    """Runs ``iw`` every interval; hands the raw ``IwText`` to ``put``. Knows its state."""
-
-    def __init__(self, cfg: Config, put: Callable[[Event], bool], stats: DaemonStats) -> None:
-        from haskond.scanner import Scanner  # lazy: only with an interface
-
-        self._make = lambda mode: Scanner(
-            cfg.wifi.iface, mode=mode, iw=cfg.wifi.iw, timeout_s=cfg.wifi.timeout_s
-        )
-        self.scanner = self._make(cfg.wifi.mode)
-        self.interval_s = cfg.wifi.scan_interval_s
-        self._put = put
-        self._stats = stats
-        self.state = "starting"
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"scanner {cfg.wifi.iface}")
-        self._thread.daemon = True
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def stop(self, timeout_s: float) -> None:
-        self._stop.set()
-        self._thread.join(timeout_s)
-
-    def _set_state(self, state: str, detail: str) -> None:
-        if state != self.state:
-            if state == "ok" and self.state == "starting":
-                log.info("WiFi scans on %s work", self.scanner.iface)
-            elif state == "ok":
-                log.warning("WiFi scans on %s work again", self.scanner.iface)
-            else:
-                log.warning("WiFi scan on %s failing (%s): %s", self.scanner.iface, state, detail)
-        self.state = state
-
-    def _run(self) -> None:
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            try:
-                run = self.scanner.capture()
-            except ScanError as err:
-                self._set_state(type(err).__name__, str(err))
-            except Exception as err:  # a bug in a thread must not go silent
-                self._stats.scan_thread_errors += 1
-                log.exception("scanner thread error")
-                self._set_state("error", str(err))
-            else:
-                self._put(run)
-                try:
-                    raise_for_run(run)
-                    self._set_state("ok", "")
-                except ScanNotPermitted as err:
-                    self._set_state("not_permitted", str(err))
-                    if self.scanner.mode == "trigger":
-                        log.warning(
-                            "iw may not trigger scans on %s (needs CAP_NET_ADMIN); using "
-                            "'scan dump' (cached results) from now on",
-                            self.scanner.iface,
-                        )
-                        self.scanner = self._make("dump")
-                except ScanError as err:
-                    self._set_state(type(err).__name__, str(err))
-            now = time.monotonic()
-            next_t = max(next_t + self.interval_s, now)
-            self._stop.wait(next_t - now)
-
-
-@dataclass(frozen=True, slots=True)
-class _MapResult:
-    """A finished map load: the map, or the error that kept it out."""
-
-    radio_map: RadioMap | None
-    error: Exception | None
-
-
-class _MapLoader:
-    """Loads the radio map off the core loop: a MongoDB source may take its server-selection
-    timeout (5 s) to fail, and the loop must keep localising meanwhile.
-
-    One load at a time: :meth:`request` starts one (False while one runs); the loop collects
-    the result with :meth:`take`. A load stuck in pymongo at shutdown is left to die with
-    the process (daemon thread).
-    """
-
-    def __init__(self, load: Callable[[Config], RadioMap] = load_map) -> None:
-        self._load = load
-        self._lock = threading.Lock()
-        self._busy = False
-        self._result: _MapResult | None = None
-
-    @property
-    def busy(self) -> bool:
-        """True while a load runs or its result waits to be taken."""
-        with self._lock:
-            return self._busy
-
-    def request(self, cfg: Config) -> bool:
-        """Start loading ``cfg``'s map in a new thread; False when a load is under way."""
-        with self._lock:
-            if self._busy:
-                return False
-            self._busy = True
-        threading.Thread(target=self._run, args=(cfg,), name="map loader", daemon=True).start()
-        return True
-
-    def take(self) -> _MapResult | None:
-        """The finished load's result (once), or None."""
-        with self._lock:
-            result, self._result = self._result, None
-            if result is not None:
-                self._busy = False
-            return result
-
-    def _run(self, cfg: Config) -> None:
-        try:
-            result = _MapResult(self._load(cfg), None)
-        except (HaskondError, RadioMapError, OSError, ImportError) as err:
-            result = _MapResult(None, err)
-        except Exception as err:  # a bug here must not leave the loader busy forever
-            log.exception("map loader error")
-            result = _MapResult(None, err)
-        with self._lock:
-            self._result = result
-
-
-class StateWriter:
-    """Writes the persisted pose in its own thread (newest wins), then trims the heap.
-
-    The core loop only hands over a :class:`SavedPose`: an fsync on a slow SD card must not
-    delay the poses.
-    """
-
-    def __init__(self, stats: DaemonStats) -> None:
-        self._stats = stats
-        self._lock = threading.Lock()
-        self._job: tuple[Path, SavedPose] | None = None
-        self._wake = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def submit(self, state_dir: Path, saved: SavedPose, *, wait: bool = False) -> None:
-        """Queue ``saved`` for ``state_dir`` (replacing an unwritten one); ``wait``: write now."""
-        if wait:
-            self._write(state_dir, saved)
-            return
-        with self._lock:
-            self._job = (state_dir, saved)
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="state-writer", daemon=True)
-            self._thread.start()
-        self._wake.set()
-
-    def stop(self) -> None:
-        """Stop the thread (an unwritten job is dropped: the caller writes the final one)."""
-        self._stop.set()
-        self._wake.set()
-        if self._thread is not None:
-            self._thread.join(0.5)
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self._wake.wait()
-            self._wake.clear()
-            with self._lock:
-                job, self._job = self._job, None
-            if job is not None and not self._stop.is_set():
-                self._write(*job)
-                release_memory()
-
-    def _write(self, state_dir: Path, saved: SavedPose) -> None:
-        try:
-            state_dir.mkdir(parents=True, exist_ok=True)
-            write_atomic(state_dir / STATE_FILE, encode_saved(saved))
-        except OSError as err:
-            self._stats.persist_failures += 1
-            if self._stats.persist_failures == 1:
-                log.warning("cannot persist the pose in %s: %s", state_dir, err)
-            return
-        self._stats.persisted += 1
 
 
 class Daemon:
@@ -474,7 +104,6 @@ class Daemon:
         self._clock = clock
         self._wall = wall_clock
         self.stats = DaemonStats()
-        self.topics = Topics.of(cfg.robot.id)
         self.queue: queue.Queue[Any] = queue.Queue(maxsize=QUEUE_SIZE)
         self._stop = threading.Event()
         self._reload = threading.Event()
@@ -484,32 +113,25 @@ class Daemon:
         self.map_state = "ok"
         self.map_size = (0, 0)  # landmarks, APs of the map in use
         self._map_retry_at: float | None = None
-        self._map_loader = _MapLoader()
+        self._map_loader = MapLoader()
         self._reload_pending = False  # a SIGHUP's load runs: READY=1 follows its result
         self._load_wanted = False  # a (re)load to start as soon as none is under way
-        self.reader: SerialReader | None = None
-        self.scan_thread: _ScanThread | None = None
-        self.link: MqttLink | None = None
+        self.inputs = Inputs(cfg, self.queue, self._put, self.stats)
+        self.publisher = Publisher(
+            cfg, stats=self.stats, clock=clock, offset_s=0.0, on_message=self._on_mqtt_message
+        )
         self.recorder: RotatingRecorder | None = None
         self.started_from = "global"
-        self._localization: Localization = "global"
-        self._ever_converged = False
+        self.localization = LocalizationState()
         self._last_odom_t: float | None = None
         self._last_scan_t: float | None = None
-        self._last_pub_t = -math.inf  # any pose message
-        self._last_filter_pub_t = -math.inf  # a filter pose (odometry ones fill in between)
-        self._pending_pose: str | None = None
         self._last_converged: PoseRecord | None = None
         self._persisted: PoseRecord | None = None  # the record last handed to the writer
         self.state_writer = StateWriter(self.stats)
         self._next_persist = 0.0
-        self._next_status = 0.0
         self._next_status_line = 0.0
         self._next_watchdog = 0.0
-        self._next_particles = 0.0
-        self._published_times: collections.deque[float] = collections.deque()
         self._incoming_map: tuple[str, RadioMap] | None = None  # (hash, map) while swapping
-        self._seq = 0
         self._watchdog_s = self.notifier.watchdog_period_s()
 
     # -- control -----------------------------------------------------------------------------
@@ -555,7 +177,7 @@ class Daemon:
         return True
 
     def _on_mqtt_message(self, topic: str, payload: bytes) -> None:
-        if topic == self.topics.initialpose:
+        if topic == self.publisher.topics.initialpose:
             self._put(_InitialPoseMsg(payload))
 
     # -- start-up ----------------------------------------------------------------------------
@@ -564,6 +186,7 @@ class Daemon:
         cfg = self.cfg
         limit_arenas()
         self.offset_s = self._wall() - self._clock()
+        self.publisher.offset_s = self.offset_s
         radio_map = load_map(cfg)  # errors end the start-up: nothing to localise against
         self.map_hash = radio_map.content_hash()
         self.map_size = (radio_map.n_landmarks, radio_map.n_aps)
@@ -601,18 +224,8 @@ class Daemon:
             )
         if restart is not None:  # after the recorder: the restart is the log's first record
             self._apply_reset(restart)
-        self._start_mqtt()
-        self.reader = SerialReader(
-            cfg.serial.port,
-            queue=self.queue,
-            baudrate=cfg.serial.baud,
-            silence_timeout_s=cfg.serial.silence_timeout_s,
-            coalesce_s=SERIAL_COALESCE_S,
-        )
-        self.reader.start()
-        if cfg.wifi.iface:
-            self.scan_thread = _ScanThread(cfg, self._put, self.stats)
-            self.scan_thread.start()
+        self.publisher.start()
+        self.inputs.start()
 
     def _record_meta(self) -> dict[str, Any]:
         cfg = self.cfg
@@ -659,29 +272,6 @@ class Daemon:
         )
         t_s = self._reset_time()
         return PoseReset(t_s, initial.x, initial.y, initial.theta, initial.cov, "saved")
-
-    def _start_mqtt(self) -> None:
-        mq = self.cfg.mqtt
-        password = read_secret(mq.password_file) if mq.password_file else None
-        will = Will(
-            self.topics.status,
-            dumps(status_offline(robot=self.cfg.robot.id, reason="connection lost")),
-        )
-        self.link = MqttLink(
-            mq.endpoint,
-            client_id=mq.client_id or f"haskond-{self.cfg.robot.id}",
-            keepalive_s=mq.keepalive_s,
-            password=password,
-            ca_file=mq.ca_file,
-            cert_file=mq.cert_file,
-            key_file=mq.key_file,
-            tls_insecure=mq.tls_insecure,
-            reconnect_min_s=mq.reconnect_min_s,
-            reconnect_max_s=mq.reconnect_max_s,
-            will=will,
-            subscriptions=((self.topics.initialpose, 1),),
-            on_message=self._on_mqtt_message,
-        ).start()
 
     # -- the loop ---------------------------------------------------------------------------
 
@@ -744,69 +334,31 @@ class Daemon:
             if rec.matched_aps > 0:
                 self._last_scan_t = rec.t_s
             self._on_record(rec)
-        if (
-            not records
-            and isinstance(event, DskBytes)
-            and self.cfg.mqtt.odometry_poses
-            and event.t_s - self._last_pub_t >= 1.0 / self.cfg.mqtt.pose_rate_hz
-        ):
+        if not records and isinstance(event, DskBytes) and self.publisher.odometry_due(event.t_s):
             # between filter poses: the last estimate moved on by the pending odometry
             pose = loc.pose_now()
             if pose is not None:
                 self.stats.odometry_poses += 1
-                self._publish_pose(pose, event.t_s, 0, "odometry")
+                self.publisher.publish_pose(pose, event.t_s, 0, "odometry", self._health())
 
-    def _health(self, now: float) -> Health:
+    def _health(self, now: float | None = None) -> Health:
         loc = self.localizer
         assert loc is not None
-        st = loc.stats
-        dsk = st["dsk"]
-        link_dropped = self.reader.stats.dropped_chunks if self.reader is not None else 0
-        return Health(
-            localization=self._localization,
-            scan_age_s=None if self._last_scan_t is None else now - self._last_scan_t,
-            odom_age_s=None if self._last_odom_t is None else now - self._last_odom_t,
-            dropped_frames=int(dsk["frames_missed"]) + int(dsk["bad_checksum"]) + link_dropped,
-            failed_scans=int(st["core"]["scan_failures"]),
+        return health(
+            self.localization.localization,
+            self._clock() if now is None else now,
+            last_scan_t=self._last_scan_t,
+            last_odom_t=self._last_odom_t,
+            localizer_stats=loc.stats,
+            link_dropped=self.inputs.dropped_chunks,
         )
 
     def _on_record(self, rec: PoseRecord) -> None:
         self.stats.poses += 1
-        pose = rec.pose
-        if pose.converged:
-            self._ever_converged = True
-            self._localization = "converged"
+        self.localization.on_pose(rec.pose.converged)
+        if rec.pose.converged:
             self._last_converged = rec
-        else:
-            self._localization = "lost" if self._ever_converged else "global"
-        if rec.t_s - self._last_filter_pub_t < 1.0 / self.cfg.mqtt.pose_rate_hz:
-            self.stats.rate_limited += 1
-            return
-        self._last_filter_pub_t = rec.t_s
-        self._publish_pose(pose, rec.t_s, rec.matched_aps, "filter")
-
-    def _publish_pose(self, pose: Pose, t_s: float, matched_aps: int, source: Any) -> None:
-        self._last_pub_t = t_s
-        self._seq += 1
-        msg = pose_message(
-            pose,
-            robot=self.cfg.robot.id,
-            stamp=t_s + self.offset_s,
-            health=self._health(self._clock()),
-            seq=self._seq,
-            matched_aps=matched_aps,
-            source=source,
-        )
-        payload = dumps(msg)
-        link = self.link  # None while starting: the pose waits for the connection
-        if link is not None and link.publish(self.topics.pose, payload, qos=self.cfg.mqtt.qos):
-            self.stats.published += 1
-            self._published_times.append(self._clock())
-            self._pending_pose = None
-        else:
-            if self._pending_pose is not None:
-                self.stats.offline_replaced += 1
-            self._pending_pose = payload  # the newest pose wins
+        self.publisher.filter_pose(rec.pose, rec.t_s, rec.matched_aps, self._health)
 
     def _apply_initial_pose(self, payload: bytes) -> None:
         loc = self.localizer
@@ -818,8 +370,7 @@ class Daemon:
             log.warning("initial pose rejected: %s", err)
             return
         self.stats.initialposes += 1
-        self._ever_converged = False
-        self._localization = "global"
+        self.localization.reset()
         log.warning("initial pose set: (%.2f, %.2f, %.2f)", p.x, p.y, p.theta)
         self._apply_reset(PoseReset(self._reset_time(), p.x, p.y, p.theta, p.cov, "initialpose"))
 
@@ -851,7 +402,7 @@ class Daemon:
     def _rebase(self, records: list[PoseRecord]) -> None:
         """After a reset of the filter: its estimate becomes the base of odometry poses
         (the old one must not be extrapolated) and is published at once."""
-        self._last_filter_pub_t = -math.inf
+        self.publisher.rebase()
         for rec in records:
             self._on_record(rec)
 
@@ -873,18 +424,14 @@ class Daemon:
             self._apply_map(result)
         if self._load_wanted and self._map_loader.request(self.cfg):
             self._load_wanted = False  # else one is under way: asked again at the next tick
-        link = self.link
-        assert link is not None
-        if link.service() or (link.connected and now >= self._next_status):
-            self._publish_status(now)
-        if self._pending_pose is not None and link.connected:
-            if link.publish(self.topics.pose, self._pending_pose, qos=self.cfg.mqtt.qos):
-                self.stats.published += 1
-                self._published_times.append(now)
-            self._pending_pose = None
-        if self.cfg.mqtt.particles and now >= self._next_particles and link.connected:
-            self._next_particles = now + 1.0 / self.cfg.mqtt.particles_rate_hz
-            self._publish_particles(now)
+        pub = self.publisher
+        if pub.status_due(now):
+            pub.publish_status(now, self._health(now), self._inputs(), self._status_extra(now))
+        pub.flush_pending(now)
+        if pub.particles_due(now):
+            loc = self.localizer
+            assert loc is not None
+            pub.publish_particles(now, loc.filter.particles, loc.filter.weights)
         if now >= self._next_persist:
             self._next_persist = now + self.cfg.state.persist_interval_s
             self._persist()
@@ -893,27 +440,17 @@ class Daemon:
             self.notifier.status(self._status_line())
 
     def _inputs(self) -> dict[str, str]:
-        serial_state = "ok" if self.reader is not None and self.reader.connected else "down"
-        wifi = "off" if self.scan_thread is None else self.scan_thread.state
         return {
-            "serial": serial_state,
-            "wifi": wifi,
+            **self.inputs.states(),
             "map": self.map_state,
-            "mqtt": "ok" if self.link is not None and self.link.connected else "down",
+            "mqtt": "ok" if self.publisher.connected else "down",
         }
-
-    def _pose_rate_hz(self, now: float) -> float:
-        window_s = 10.0
-        times = self._published_times
-        while times and times[0] < now - window_s:
-            times.popleft()
-        return round(len(times) / window_s, 2)
 
     def _status_extra(self, now: float) -> dict[str, Any]:
         loc = self.localizer
         assert loc is not None
-        link = self.reader.snapshot() if self.reader is not None else None
-        mq = self.link.snapshot() if self.link is not None else None
+        link = self.inputs.link_snapshot()
+        mq = self.publisher.snapshot()
         return {
             "version": __version__,
             "map_hash": self.map_hash,
@@ -921,7 +458,7 @@ class Daemon:
             "map_aps": self.map_size[1],
             "n_particles": loc.filter.n,
             "ess": loc.filter.ess,
-            "pose_rate_hz": self._pose_rate_hz(now),
+            "pose_rate_hz": self.publisher.rate.hz(now),
             "started_from": self.started_from,
             "counters": {
                 **asdict(self.stats),
@@ -932,44 +469,10 @@ class Daemon:
             },
         }
 
-    def _publish_status(self, now: float) -> None:
-        self._next_status = now + self.cfg.mqtt.status_interval_s
-        msg = status_online(
-            robot=self.cfg.robot.id,
-            stamp=now + self.offset_s,
-            health=self._health(now),
-            inputs=self._inputs(),
-            extra=self._status_extra(now),
-        )
-        assert self.link is not None
-        self.link.publish(self.topics.status, dumps(msg), qos=1, retain=True)
-
-    def _publish_particles(self, now: float) -> None:
-        loc = self.localizer
-        assert loc is not None and self.link is not None
-        msg = particles_message(
-            loc.filter.particles,
-            loc.filter.weights,
-            robot=self.cfg.robot.id,
-            stamp=now + self.offset_s,
-            max_count=self.cfg.mqtt.particles_max,
-        )
-        if self.link.publish(self.topics.particles, dumps(msg), qos=0):
-            self.stats.particles_published += 1
-
     def _status_line(self) -> str:
         now = self._clock()
         h = self._health(now) if self.localizer is not None else None
-        inputs = self._inputs()
-        if h is None:
-            return "starting"
-        scan = "none" if h.scan_age_s is None else f"{h.scan_age_s:.1f} s ago"
-        down = [k for k, v in inputs.items() if v not in ("ok", "off")]
-        return (
-            f"{h.localization}; {self._pose_rate_hz(now):.1f} poses/s; scan {scan}; "
-            f"{h.dropped_frames} dropped frames; {h.failed_scans} failed scans"
-            + (f"; down: {', '.join(down)}" if down else "")
-        )
+        return status_line(h, self._inputs(), self.publisher.rate.hz(now))
 
     def _persist(self, *, wait: bool = False) -> None:
         """Hand the last converged pose to the state writer (the fsync is not the loop's);
@@ -1026,12 +529,13 @@ class Daemon:
                 ),
                 log=new.log,
             )
+            self.publisher.cfg = self.cfg
             logging.getLogger("haskond").setLevel(new.log.level.upper())
         self._reload_pending = True
         self._map_retry_at = None
         self._load_wanted = True  # with the config just read, after any load under way
 
-    def _apply_map(self, result: _MapResult) -> None:
+    def _apply_map(self, result: MapResult) -> None:
         """Swap in a loaded map (the pose kept), or keep the old one and retry later."""
         loc = self.localizer
         assert loc is not None
@@ -1093,26 +597,12 @@ class Daemon:
     # -- shutdown ---------------------------------------------------------------------------
 
     def _shutdown(self, *, publish: bool) -> None:
-        if self.reader is not None:
-            self.reader.stop(timeout_s=0.5)
-        if self.scan_thread is not None:
-            self.scan_thread.stop(timeout_s=0.3)  # a running iw may outlive us; it is harmless
+        self.inputs.stop()
         if self.localizer is not None:
             self.state_writer.stop()
             self._persisted = None  # the writer may have dropped its last job: write it here
             self._persist(wait=True)
-        if self.link is not None:
-            final = None
-            if publish:
-                final = (
-                    self.topics.status,
-                    dumps(
-                        status_offline(
-                            robot=self.cfg.robot.id, reason="stopped", stamp=self._wall()
-                        )
-                    ),
-                )
-            self.link.stop(final, timeout_s=0.8)
+        self.publisher.stop(self._wall() if publish else None)
         if self.recorder is not None:
             self.recorder.close()
         log.info(

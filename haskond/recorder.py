@@ -1,25 +1,27 @@
-"""``haskond record``: write a live session log from the DSK serial port and the scanner.
+"""Session logs written live: ``haskond record`` and the daemon's ``--record``.
 
 [IO] A :class:`~haskond.serialio.SerialReader` and (with an interface) a scanner thread put
 events on one queue; this thread writes them through a
 :class:`~haskond.sessionlog.SessionWriter` (one flushed line per record). The header is
 written once the serial port is open, so a header on disk means bytes are being recorded.
 Ends on SIGINT/SIGTERM, ``duration_s`` or a ``stop`` event, then drains the queue.
+:class:`RotatingRecorder` is the daemon's log of the events it consumed, rotated by size.
 """
 
 from __future__ import annotations
 
 import datetime
 import logging
+import os
 import queue
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import IO, Any
 
 from haskond import __version__
 from haskond.events import DskBytes, Event, IwText
@@ -177,3 +179,67 @@ def _install_signal_handlers(stop: threading.Event) -> Callable[[], None]:
             signal.signal(sig, old)
 
     return restore
+
+
+class RotatingRecorder:
+    """Session log of the consumed events, rotated by size: ``FILE``, ``FILE.1`` ... ``FILE.keep``.
+
+    Each file is a complete session log (its own header, the same ``meta`` plus ``part``).
+    :meth:`write` returns the event as written (a timestamp may be raised to keep the log
+    monotonic): the core consumes exactly that, so a replay gives the same poses.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        geometry: RobotGeometry,
+        meta: Mapping[str, Any],
+        *,
+        max_bytes: int,
+        keep: int,
+        created: Callable[[], str],
+    ) -> None:
+        self.path = Path(path)
+        self.geometry = geometry
+        self.meta = dict(meta)
+        self.max_bytes = max_bytes
+        self.keep = keep
+        self._created = created
+        self.part = 0
+        self.rotations = 0
+        self._f: IO[str] | None = None
+        self._writer: SessionWriter | None = None
+        self._open()
+
+    def _open(self) -> None:
+        self._f = open(self.path, "w", encoding="utf-8", newline="\n")  # noqa: SIM115
+        self._writer = SessionWriter(
+            self._f, self.geometry, self._created(), {**self.meta, "part": self.part}
+        )
+
+    def write(self, event: Event) -> Event:
+        """Append ``event``; rotate when the file has reached ``max_bytes``."""
+        assert self._writer is not None and self._f is not None
+        written = self._writer.write(event)
+        if self._f.tell() >= self.max_bytes:
+            self.rotate()
+        return written
+
+    def rotate(self) -> None:
+        """Close the current file, shift the old ones up by one, start a new file."""
+        self.close()
+        for k in range(self.keep - 1, 0, -1):
+            src = self.path.with_name(f"{self.path.name}.{k}")
+            if src.exists():
+                os.replace(src, self.path.with_name(f"{self.path.name}.{k + 1}"))
+        os.replace(self.path, self.path.with_name(f"{self.path.name}.1"))
+        self.part += 1
+        self.rotations += 1
+        self._open()
+
+    def close(self) -> None:
+        """Close the current file (idempotent)."""
+        if self._f is not None:
+            self._f.close()
+        self._f = None
+        self._writer = None

@@ -146,3 +146,35 @@ def setup_logging(identifier: str, level: int, env: Mapping[str, str] | None = N
             return "journal"
         log.info("systemd-python not installed: logging to stderr (journald keeps it anyway)")
     return "stderr"
+
+
+# --------------------------------------------------------------------------- process memory
+
+
+def limit_arenas(n: int = 2) -> bool:
+    """Cap glibc's malloc arenas (``M_ARENA_MAX``) before threads start: each thread that
+    allocates would otherwise get its own arena and the RSS creeps up. False where
+    unavailable."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(-8, n))  # M_ARENA_MAX
+    except (OSError, AttributeError):
+        return False
+
+
+def release_memory() -> bool:
+    """Give freed heap back to the OS (glibc ``malloc_trim``); False where unavailable.
+
+    Building the measurement model allocates and frees tens of MB of temporaries; glibc
+    keeps that heap mapped, so without a trim the daemon's RSS stays ~25 MB above what it
+    uses (measured with bench/live_load.py). Called after start-up and after a map swap.
+    """
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.malloc_trim(0))
+    except (OSError, AttributeError):
+        return False

@@ -17,15 +17,10 @@ from realparts_mqtt import Subscriber, wait_for
 
 from bench.livesim import Mosquitto, PtyDsk, free_port, mosquitto_path, simulate_laps, world_map
 from haskond.config import parse_config
-from haskond.daemon import (
-    Daemon,
-    RotatingRecorder,
-    _MapLoader,
-    read_saved,
-    write_atomic,
-)
+from haskond.daemon import Daemon
 from haskond.errors import MapStoreError
 from haskond.events import DskBytes, IwText, Truth
+from haskond.mapsource import MapLoader
 from haskond.messages import (
     MessageError,
     SavedPose,
@@ -36,8 +31,10 @@ from haskond.messages import (
     restart_belief,
 )
 from haskond.odometry import DEFAULT_GEOMETRY
+from haskond.recorder import RotatingRecorder
 from haskond.service import Notifier
 from haskond.sessionlog import read_session
+from haskond.statestore import read_saved, write_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 BOUNDS = (0.0, 0.0, 10.0, 10.0)
@@ -147,7 +144,7 @@ def test_map_loader_runs_one_load_at_a_time_off_the_caller() -> None:
             raise MapStoreError("cannot reach MongoDB")
         return world
 
-    loader = _MapLoader(load)  # type: ignore[arg-type]
+    loader = MapLoader(load)  # type: ignore[arg-type]
     assert loader.request("up")  # type: ignore[arg-type]
     assert not loader.request("again") and loader.busy  # type: ignore[arg-type]
     assert loader.take() is None  # still loading: the caller goes on

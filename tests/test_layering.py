@@ -95,7 +95,7 @@ ALLOWED: dict[tuple[str, str, str], str] = {
 # Modules that are pure today; dropping the [P] marker must not silently exempt one.
 KNOWN_PURE = _words(
     "haskond/config.py haskond/configspec.py haskond/core.py haskond/dsk.py "
-    "haskond/dsksim.py haskond/errors.py "
+    "haskond/dsksim.py haskond/errors.py haskond/health.py "
     "haskond/events.py haskond/filter.py haskond/measurement.py haskond/odometry.py "
     "haskond/pose.py haskond/radiomap.py haskond/resample.py haskond/sessionlog.py "
     "haskond/wifi.py sensdug/protocol.py"
