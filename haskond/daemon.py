@@ -20,6 +20,7 @@ set flags.
 from __future__ import annotations
 
 import datetime
+import hashlib
 import logging
 import queue
 import signal
@@ -36,7 +37,7 @@ from haskond.config import Config, changed_keys, parse_config
 from haskond.core import Localizer, PoseRecord
 from haskond.errors import ConfigError, SessionLogError
 from haskond.events import DskBytes, Event, MapSwap, PoseReset
-from haskond.health import DaemonStats, LocalizationState, health, status_line
+from haskond.health import DaemonStats, LocalizationState, LogLimiter, health, status_line
 from haskond.inputs import Inputs
 from haskond.mapsource import MapLoader, MapResult, load_map, map_source
 from haskond.messages import (
@@ -47,12 +48,20 @@ from haskond.messages import (
     parse_initial_pose,
     restart_belief,
 )
+from haskond.mqtt import Inbound
 from haskond.publisher import Publisher
 from haskond.radiomap import RadioMap
 from haskond.recorder import RotatingRecorder
 from haskond.service import Notifier, limit_arenas, release_memory
 from haskond.sessionlog import RUN_WRITER
-from haskond.statestore import STATE_FILE, StateWriter, read_saved, write_atomic
+from haskond.statestore import (
+    STATE_FILE,
+    StateWriter,
+    read_applied_initialpose,
+    read_saved,
+    write_applied_initialpose,
+    write_atomic,
+)
 
 __all__ = [
     "Daemon",
@@ -72,9 +81,14 @@ TICK_S = 0.1
 STATUS_LINE_S = 1.0
 
 
+REJECT_LOG_S = 10.0
+"""Rejected inbound messages are logged at most once in this period (the rest counted)."""
+
+
 @dataclass(frozen=True, slots=True)
 class _InitialPoseMsg:
     payload: bytes
+    retained: bool
 
 
 class Daemon:
@@ -118,7 +132,7 @@ class Daemon:
         self._load_wanted = False  # a (re)load to start as soon as none is under way
         self.inputs = Inputs(cfg, self.queue, self._put, self.stats)
         self.publisher = Publisher(
-            cfg, stats=self.stats, clock=clock, offset_s=0.0, on_message=self._on_mqtt_message
+            cfg, stats=self.stats, clock=clock, offset_s=0.0, on_inbound=self._on_mqtt_message
         )
         self.recorder: RotatingRecorder | None = None
         self.started_from = "global"
@@ -133,6 +147,8 @@ class Daemon:
         self._next_watchdog = 0.0
         self._incoming_map: tuple[str, RadioMap] | None = None  # (hash, map) while swapping
         self._watchdog_s = self.notifier.watchdog_period_s()
+        self._reject_log = LogLimiter(REJECT_LOG_S)
+        self._applied_initialpose = read_applied_initialpose(Path(cfg.state.dir))
 
     # -- control -----------------------------------------------------------------------------
 
@@ -176,9 +192,10 @@ class Daemon:
             return False
         return True
 
-    def _on_mqtt_message(self, topic: str, payload: bytes) -> None:
-        if topic == self.publisher.topics.initialpose:
-            self._put(_InitialPoseMsg(payload))
+    def _on_mqtt_message(self, msg: Inbound) -> None:
+        """paho's thread: hand the message to the loop (nothing else; never raises)."""
+        if msg.topic == self.publisher.topics.initialpose:
+            self._put(_InitialPoseMsg(msg.payload, msg.retained))
 
     # -- start-up ----------------------------------------------------------------------------
 
@@ -323,7 +340,7 @@ class Daemon:
         loc = self.localizer
         assert loc is not None
         if isinstance(item, _InitialPoseMsg):
-            self._apply_initial_pose(item.payload)
+            self._apply_initial_pose(item)
             return
         event: Event = self._log_event(item)
         self.stats.events += 1
@@ -360,19 +377,47 @@ class Daemon:
             self._last_converged = rec
         self.publisher.filter_pose(rec.pose, rec.t_s, rec.matched_aps, self._health)
 
-    def _apply_initial_pose(self, payload: bytes) -> None:
+    def _apply_initial_pose(self, msg: _InitialPoseMsg) -> None:
+        """An ``initialpose`` message: applied, or a counted rejection with its reason in
+        the log. Whatever the payload, nothing raises out of here (one message must never
+        stop the robot)."""
+        try:
+            self._initial_pose(msg)
+        except MessageError as err:
+            self._reject_initial_pose(str(err))
+        except Exception as err:  # a bug this payload found: rejected, the daemon goes on
+            log.debug("initial pose failed", exc_info=True)
+            self._reject_initial_pose(f"{type(err).__name__}: {err}")
+
+    def _initial_pose(self, msg: _InitialPoseMsg) -> None:
         loc = self.localizer
         assert loc is not None
-        try:
-            p: InitialPose = parse_initial_pose(payload, loc.map.bounds)
-        except MessageError as err:
-            self.stats.initialposes_rejected += 1
-            log.warning("initial pose rejected: %s", err)
+        p: InitialPose = parse_initial_pose(msg.payload, loc.map.bounds)
+        sha = hashlib.sha256(msg.payload).hexdigest()
+        if msg.retained and sha == self._applied_initialpose:
+            # the broker's stored copy of a command already carried out: not again
+            self.stats.initialposes_retained_skipped += 1
+            log.info("retained initial pose %s… was applied before: ignored", sha[:12])
             return
         self.stats.initialposes += 1
         self.localization.reset()
-        log.warning("initial pose set: (%.2f, %.2f, %.2f)", p.x, p.y, p.theta)
+        log.warning(
+            "initial pose set: (%.2f, %.2f, %.2f)%s",
+            p.x,
+            p.y,
+            p.theta,
+            " (retained)" if msg.retained else "",
+        )
         self._apply_reset(PoseReset(self._reset_time(), p.x, p.y, p.theta, p.cov, "initialpose"))
+        self._applied_initialpose = sha
+        write_applied_initialpose(Path(self.cfg.state.dir), sha, self._wall())
+
+    def _reject_initial_pose(self, reason: str) -> None:
+        self.stats.initialposes_rejected += 1
+        left_out = self._reject_log.allow(self._clock())
+        if left_out is not None:
+            more = f" ({left_out} more rejected since the last report)" if left_out else ""
+            log.warning("initial pose rejected: %s%s", reason, more)
 
     def _reset_time(self) -> float:
         """The time a reset of the belief is taken to hold at: the latest odometry."""

@@ -28,7 +28,8 @@ class DaemonStats:
     odometry_poses: int = 0  # extrapolated poses published between filter poses
     offline_replaced: int = 0  # pose messages replaced while the broker was unreachable
     initialposes: int = 0
-    initialposes_rejected: int = 0
+    initialposes_rejected: int = 0  # bad payloads (the reason is logged, rate-limited)
+    initialposes_retained_skipped: int = 0  # retained copies of a pose applied before
     map_reloads: int = 0  # maps swapped in
     map_reload_failures: int = 0
     reload_requests: int = 0
@@ -60,6 +61,25 @@ class LocalizationState:
         """A new belief set by hand (an initial pose): not converged, and never was."""
         self.ever_converged = False
         self.localization = "global"
+
+
+class LogLimiter:
+    """At most one log line per ``period_s`` for a recurring problem (a flood of bad
+    messages must not flood the journal); the lines in between are counted."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self._next = -float("inf")
+        self._suppressed = 0
+
+    def allow(self, now: float) -> int | None:
+        """None: do not log now (counted); else log, and this many were left out before."""
+        if now < self._next:
+            self._suppressed += 1
+            return None
+        self._next = now + self.period_s
+        left_out, self._suppressed = self._suppressed, 0
+        return left_out
 
 
 class PoseRate:

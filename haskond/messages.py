@@ -156,11 +156,61 @@ DEFAULT_INITIAL_COV = (0.25, 0.0, 0.0, 0.0, 0.25, 0.0, 0.0, 0.0, 0.1)
 """Used when an initial pose comes without ``cov``: 0.5 m and 0.32 rad (1-sigma)."""
 
 
+def _finite(v: Any) -> float | None:
+    """``v`` as a finite float, or None (not a number, a bool, NaN, infinite, or an integer
+    too large for a float: JSON allows any number of digits)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _show(v: Any) -> str:
+    """A short ``repr`` for an error message (a 400-digit number is not echoed whole)."""
+    if isinstance(v, int) and not isinstance(v, bool) and v.bit_length() > 64:
+        return f"an integer of {len(str(abs(v)))} digits"
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def _number(doc: Mapping[str, Any], key: str) -> float:
-    v = doc.get(key)
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise MessageError(f"{key!r} must be a finite number, got {v!r}")
-    return float(v)
+    f = _finite(doc.get(key))
+    if f is None:
+        raise MessageError(f"{key!r} must be a finite number, got {_show(doc.get(key))}")
+    return f
+
+
+MAX_INITIALPOSE_BYTES = 4096
+"""An initial pose is about 100 bytes; anything longer is refused before JSON parsing."""
+MAX_HEADING_VAR_RAD2 = math.pi**2
+"""A heading 1-sigma of pi is already a uniform heading; more is not a belief."""
+
+
+def _decode_json(payload: bytes | str) -> Any:
+    """The JSON document of an inbound payload; MessageError for anything else (too large,
+    not UTF-8, lone surrogates, not JSON, nested too deeply)."""
+    if len(payload) > MAX_INITIALPOSE_BYTES:
+        raise MessageError(f"payload of {len(payload)} bytes is too large")
+    if isinstance(payload, bytes | bytearray):
+        try:
+            text = bytes(payload).decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise MessageError(f"not UTF-8 text: {err.reason} at byte {err.start}") from None
+    else:
+        text = payload
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise MessageError("not UTF-8 text: lone surrogate") from None
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise MessageError("not JSON: nested too deeply") from None
+    except ValueError as err:
+        raise MessageError(f"not JSON: {err}") from None
 
 
 def parse_initial_pose(
@@ -168,15 +218,13 @@ def parse_initial_pose(
 ) -> InitialPose:
     """Validate an ``initialpose`` payload ``{"x", "y", "theta", "cov"}`` (``cov`` optional).
 
-    ``x, y`` must lie in the map ``bounds`` (xmin, ymin, xmax, ymax); ``cov`` 9 finite
-    numbers forming a symmetric positive-definite matrix. Raises MessageError.
+    At most :data:`MAX_INITIALPOSE_BYTES` of UTF-8 JSON. ``x, y`` must lie in the map
+    ``bounds`` (xmin, ymin, xmax, ymax); ``cov`` 9 finite numbers forming a symmetric
+    positive-definite matrix whose position variances are at most the map's extent squared
+    (at least 1 m²) and whose heading variance is at most pi². Raises MessageError, and
+    nothing else, whatever the payload.
     """
-    if len(payload) > 65536:
-        raise MessageError(f"payload of {len(payload)} bytes is too large")
-    try:
-        doc = json.loads(payload)
-    except (ValueError, UnicodeDecodeError) as err:
-        raise MessageError(f"not JSON: {err}") from None
+    doc = _decode_json(payload)
     if not isinstance(doc, dict):
         raise MessageError("must be a JSON object")
     x, y, theta = _number(doc, "x"), _number(doc, "y"), _number(doc, "theta")
@@ -186,17 +234,24 @@ def parse_initial_pose(
     raw = doc.get("cov", list(DEFAULT_INITIAL_COV))
     if not isinstance(raw, list) or len(raw) != 9:
         raise MessageError("'cov' must be a list of 9 numbers (3 x 3, row-major)")
-    if not all(
-        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in raw
-    ):
+    values = [_finite(v) for v in raw]
+    if any(v is None for v in values):
         raise MessageError("'cov' must hold finite numbers")
-    c = np.array(raw, dtype=np.float64).reshape(3, 3)
+    c = np.array(values, dtype=np.float64).reshape(3, 3)
+    extent_m = max(x1 - x0, y1 - y0, 1.0)
+    if max(c[0, 0], c[1, 1]) > extent_m**2 or c[2, 2] > MAX_HEADING_VAR_RAD2:
+        raise MessageError(
+            f"'cov' variances must be at most {extent_m**2:.4g} m² (the map's extent squared) "
+            f"and {MAX_HEADING_VAR_RAD2:.4g} rad²"
+        )
     if not np.allclose(c, c.T, rtol=1e-6, atol=1e-9):
         raise MessageError("'cov' is not symmetric")
-    if np.linalg.eigvalsh(c).min() <= 0:
+    with np.errstate(all="ignore"):
+        eig = np.linalg.eigvalsh(c)
+    if not np.all(np.isfinite(eig)) or eig.min() <= 0:
         raise MessageError("'cov' is not positive definite")
     theta = math.remainder(theta, 2.0 * math.pi)
-    return InitialPose(x, y, theta, tuple(float(v) for v in raw))
+    return InitialPose(x, y, theta, tuple(float(v) for v in c.reshape(-1)))
 
 
 # --------------------------------------------------------------------------- persisted pose
@@ -235,8 +290,8 @@ def decode_saved(text: str) -> SavedPose:
     """Inverse of :func:`encode_saved`; MessageError when it is not a valid state file."""
     try:
         doc = json.loads(text)
-    except ValueError as err:
-        raise MessageError(f"not JSON: {err}") from None
+    except (ValueError, RecursionError) as err:
+        raise MessageError(f"not JSON: {type(err).__name__}: {err}") from None
     if not isinstance(doc, dict) or doc.get("format") != STATE_FORMAT:
         raise MessageError(f"not a {STATE_FORMAT} file")
     if doc.get("version") != STATE_VERSION:

@@ -47,6 +47,18 @@ LOG_DOWN_AFTER_S = 2.0
 """A broker unreachable this long is logged (once per outage)."""
 MAX_QUEUED = 64
 """paho's cap on QoS > 0 messages in flight or waiting (a slow broker cannot grow memory)."""
+CALLBACK_ERROR_LOG_S = 60.0
+"""A failing callback is logged with its traceback at most once in this period."""
+
+
+@dataclass(frozen=True, slots=True)
+class Inbound:
+    """A message that arrived on a subscription. ``retained``: the broker sent it from its
+    store because we (re)subscribed, not because someone published it just now."""
+
+    topic: str
+    payload: bytes
+    retained: bool
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +88,7 @@ class MqttStats:
     not_connected: int = 0  # publish() calls refused while disconnected
     publish_errors: int = 0  # paho refused (queue full, connection lost meanwhile)
     received: int = 0  # messages handed to on_message
+    callback_errors: int = 0  # exceptions caught in a paho callback (never raised into paho)
 
 
 def read_secret(path: str) -> str:
@@ -100,8 +113,10 @@ class MqttLink:
     """A paho client that connects in the background and keeps reconnecting.
 
     ``subscriptions``: topic filters (re)subscribed after every connect, their messages
-    given to ``on_message(topic, payload)`` in paho's thread (hand off only). Call
-    :meth:`start`, then :meth:`service` regularly from the owning loop.
+    given to ``on_message(topic, payload)`` or ``on_inbound(Inbound)`` (which also says
+    whether the message was retained) in paho's thread (hand off only). Nothing raises out
+    of a paho callback: an exception is counted (``callback_errors``) and logged, at most
+    once a minute. Call :meth:`start`, then :meth:`service` regularly from the owning loop.
     """
 
     def __init__(
@@ -120,11 +135,14 @@ class MqttLink:
         will: Will | None = None,
         subscriptions: tuple[tuple[str, int], ...] = (),
         on_message: Callable[[str, bytes], None] | None = None,
+        on_inbound: Callable[[Inbound], None] | None = None,
     ) -> None:
         self.endpoint = endpoint
         self.stats = MqttStats()
         self._subscriptions = subscriptions
         self._on_message_cb = on_message
+        self._on_inbound_cb = on_inbound
+        self._next_error_log = 0.0
         self._connected = threading.Event()
         self._lock = threading.Lock()
         self._generation = 0  # connects seen by paho's thread
@@ -161,14 +179,34 @@ class MqttLink:
             raise ConfigError("mqtt.ca_file / mqtt.cert_file need an mqtts:// URL")
         if will is not None:
             c.will_set(will.topic, will.payload, qos=will.qos, retain=True)
-        c.on_connect = self._on_connect
-        c.on_disconnect = self._on_disconnect
-        c.on_message = self._on_message
+        c.on_connect = self._guarded(self._on_connect)
+        c.on_disconnect = self._guarded(self._on_disconnect)
+        c.on_message = self._guarded(self._on_message)
         self.client = c
         self._keepalive_s = keepalive_s
         self._started = False
 
     # -- paho's thread: hand off only -----------------------------------------------------
+
+    def _guarded(self, callback: Callable[..., None]) -> Callable[..., None]:
+        """``callback`` that never raises into paho (an exception there ends paho's network
+        thread: no more reconnects, no more messages)."""
+
+        def guarded(*args: object) -> None:
+            try:
+                callback(*args)
+            except Exception:
+                self.stats.callback_errors += 1
+                now = time.monotonic()
+                if now >= self._next_error_log:
+                    self._next_error_log = now + CALLBACK_ERROR_LOG_S
+                    log.exception(
+                        "MQTT %s failed (%d so far; ignored)",
+                        callback.__name__.lstrip("_"),
+                        self.stats.callback_errors,
+                    )
+
+        return guarded
 
     def _on_connect(self, client, userdata, flags, reason_code, properties) -> None:  # type: ignore[no-untyped-def]
         if reason_code.is_failure:
@@ -196,8 +234,11 @@ class MqttLink:
 
     def _on_message(self, client, userdata, message) -> None:  # type: ignore[no-untyped-def]
         self.stats.received += 1
+        payload = bytes(message.payload)
         if self._on_message_cb is not None:
-            self._on_message_cb(message.topic, bytes(message.payload))
+            self._on_message_cb(message.topic, payload)
+        if self._on_inbound_cb is not None:
+            self._on_inbound_cb(Inbound(message.topic, payload, bool(message.retain)))
 
     # -- owner ------------------------------------------------------------------------------
 

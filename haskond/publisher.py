@@ -26,7 +26,7 @@ from haskond.messages import (
     status_offline,
     status_online,
 )
-from haskond.mqtt import MqttLink, MqttStats, Topics, Will, read_secret
+from haskond.mqtt import Inbound, MqttLink, MqttStats, Topics, Will, read_secret
 from haskond.pose import Pose
 
 log = logging.getLogger(__name__)
@@ -36,8 +36,9 @@ class Publisher:
     """Poses, status and particles of one robot over one :class:`MqttLink`.
 
     ``offset_s``: wall minus monotonic seconds (``stamp`` = event time + offset).
-    ``on_message(topic, payload)``: inbound messages, called in paho's thread (hand off
-    only). :attr:`cfg` is replaced on reload (its ``mqtt`` rate keys apply at once).
+    ``on_inbound(Inbound)``: inbound messages, called in paho's thread (hand off only;
+    an exception is caught and counted by the link). :attr:`cfg` is replaced on reload
+    (its ``mqtt`` rate keys apply at once).
     """
 
     def __init__(
@@ -47,14 +48,14 @@ class Publisher:
         stats: DaemonStats,
         clock: Callable[[], float],
         offset_s: float,
-        on_message: Callable[[str, bytes], None],
+        on_inbound: Callable[[Inbound], None],
     ) -> None:
         self.cfg = cfg
         self.topics = Topics.of(cfg.robot.id)
         self._stats = stats
         self._clock = clock
         self.offset_s = offset_s
-        self._on_message = on_message
+        self._on_inbound = on_inbound
         self.link: MqttLink | None = None
         self.rate = PoseRate()
         self._seq = 0
@@ -86,7 +87,7 @@ class Publisher:
             reconnect_max_s=mq.reconnect_max_s,
             will=will,
             subscriptions=((self.topics.initialpose, 1),),
-            on_message=self._on_message,
+            on_inbound=self._on_inbound,
         ).start()
 
     @property

@@ -7,6 +7,7 @@ and :class:`StateWriter`, the one thread that writes ``pose.json`` (``docs/daemo
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import threading
@@ -19,6 +20,9 @@ from haskond.service import release_memory
 log = logging.getLogger(__name__)
 
 STATE_FILE = "pose.json"
+INITIALPOSE_FILE = "initialpose.json"
+"""The last initial pose applied (its payload's SHA-256 and when): a retained copy of it
+that the broker sends again on a restart or a reconnect is not applied twice."""
 
 
 class PersistCounters(Protocol):
@@ -64,6 +68,32 @@ def read_saved(path: Path) -> SavedPose | None:
     except MessageError as err:
         log.warning("ignoring the saved pose %s: %s", path, err)
         return None
+
+
+def read_applied_initialpose(state_dir: Path) -> str | None:
+    """The SHA-256 (hex) of the last initial pose applied, or None (absent or unreadable)."""
+    try:
+        doc = json.loads((state_dir / INITIALPOSE_FILE).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, RecursionError) as err:
+        log.warning("ignoring %s: %s", state_dir / INITIALPOSE_FILE, err)
+        return None
+    sha = doc.get("sha256") if isinstance(doc, dict) else None
+    return sha if isinstance(sha, str) else None
+
+
+def write_applied_initialpose(state_dir: Path, sha256: str, wall_s: float) -> bool:
+    """Remember the initial pose just applied; False (logged) when the state dir is not
+    writable: a retained copy may then be applied once more after a restart."""
+    try:
+        state_dir.mkdir(parents=True, exist_ok=True)
+        doc = {"sha256": sha256, "wall_s": wall_s}
+        write_atomic(state_dir / INITIALPOSE_FILE, json.dumps(doc) + "\n")
+    except OSError as err:
+        log.warning("cannot remember the applied initial pose in %s: %s", state_dir, err)
+        return False
+    return True
 
 
 class StateWriter:

@@ -65,11 +65,22 @@ def test_initial_pose_valid_and_default_cov() -> None:
         (b'{"x": 1, "y": 1, "theta": 0, "cov": [1, 0, 0]}', "list of 9 numbers"),
         (b'{"x": 1, "y": 1, "theta": 0, "cov": [1,2,0, 0,1,0, 0,0,1]}', "not symmetric"),
         (b'{"x": 1, "y": 1, "theta": 0, "cov": [1,0,0, 0,-1,0, 0,0,1]}', "positive definite"),
-        (b"\xff\xfe", "not JSON"),
+        (b"\xff\xfe", "not UTF-8"),
         (b"{" * 70000, "too large"),
+        (b'{"x": 1' + b"0" * 400 + b', "y": 1, "theta": 0}', "integer of 401 digits"),
+        (b"[" * 4000, "nested too deeply"),
+        (b'{"x": 1, "y": 1, "theta": 0, "cov": [1e300,0,0, 0,1e300,0, 0,0,1e300]}', "extent"),
+        (b'{"x": 1, "y": 1, "theta": 0, "cov": [101,0,0, 0,1,0, 0,0,1]}', "at most 100 m"),
+        (b'{"x": 1, "y": 1, "theta": 0, "cov": [1,0,0, 0,1,0, 0,0,10]}', "9.87 rad"),
+        (
+            b'{"x": 1, "y": 1, "theta": 0, "cov": [1,0,0, 0,1,0, 0,0,1' + b"0" * 400 + b"]}",
+            "finite",
+        ),
+        ('{"x": 1, "y": 1, "theta": 0, "n": "\ud800"}', "lone surrogate"),
+        (b'{"x": 1, "y": 1, "theta": 0, "n": "\xed\xa0\x80"}', "not UTF-8"),
     ],
 )
-def test_initial_pose_rejected(payload: bytes, needle: str) -> None:
+def test_initial_pose_rejected(payload: bytes | str, needle: str) -> None:
     with pytest.raises(MessageError, match=needle):
         parse_initial_pose(payload, BOUNDS)
 
@@ -281,7 +292,8 @@ def test_broker_down_at_start_and_initial_pose_over_mqtt(tmp_path: Path) -> None
     state = read_saved(tmp_path / "state" / "pose.json")
     assert state is not None and state.robot == "inproc"
     assert math.hypot(state.x - 7.0, state.y - 8.0) < 3.0
-    assert os.listdir(tmp_path / "state") == ["pose.json"]
+    # no temp file left; the applied initial pose remembered (a retained copy is not re-run)
+    assert sorted(os.listdir(tmp_path / "state")) == ["initialpose.json", "pose.json"]
 
 
 # --------------------------------------------------------------------------- the command

@@ -16,7 +16,7 @@ from realparts_mqtt import Subscriber, mosquitto, wait_for  # noqa: F401 - fixtu
 from bench.livesim import Mosquitto, free_port, mosquitto_path
 from haskond.config import MqttEndpoint, parse_mqtt_url
 from haskond.errors import ConfigError
-from haskond.mqtt import MqttLink, Topics, Will, read_secret
+from haskond.mqtt import Inbound, MqttLink, Topics, Will, read_secret
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.timeout(60)
@@ -71,6 +71,33 @@ def test_publish_and_receive(mosquitto: Mosquitto) -> None:  # noqa: F811
         assert msgs[0][3] is True and json.loads(msgs[0][2]) == {"state": "offline"}
     finally:
         late.close()
+
+
+def test_a_failing_callback_never_stops_the_link(mosquitto: Mosquitto) -> None:  # noqa: F811
+    """An exception in a handler is counted and logged; paho's network thread goes on (an
+    exception raised into paho ends it: no more messages, no more reconnects)."""
+    got: list[Inbound] = []
+
+    def handler(msg: Inbound) -> None:
+        if msg.payload == b"boom":
+            raise OverflowError("int too large to convert to float")
+        got.append(msg)
+
+    a = link(mosquitto.port, subscriptions=(("rfkon/r1/initialpose", 1),), on_inbound=handler)
+    sub = Subscriber(mosquitto.port, [])
+    a.start()
+    try:
+        assert a.wait_connected(10)
+        wait_for(a.service, "subscribed")
+        wait_for(lambda: sub.connects, "the sender")
+        for payload in (b"boom", b"boom", b"ok"):
+            sub.client.publish("rfkon/r1/initialpose", payload, qos=1)
+        wait_for(lambda: got, "the message after the failures")
+        assert [m.payload for m in got] == [b"ok"] and got[0].retained is False
+        assert a.stats.callback_errors == 2 and a.connected
+    finally:
+        a.stop()
+        sub.close()
 
 
 def test_last_will_on_a_crash(mosquitto: Mosquitto, tmp_path: Path) -> None:  # noqa: F811
