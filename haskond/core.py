@@ -224,6 +224,9 @@ class Localizer:
         self._truth: Truth | None = None
         self._last_scan_t: float | None = None  # end time of the last applied scan
         self._last_rss: dict[str, float] | None = None  # readings of the last parsed scan
+        self._failing: str | None = None  # the kind of the scan failure spell under way
+        self._failing_n = 0  # failed scans in it
+        self._stale_n = 0  # stale scans since the last fresh one
         self._last_estimate: Pose | None = None  # at the filter's time, of the last record
         self._map_resolver = map_resolver
 
@@ -434,14 +437,25 @@ class Localizer:
             kind = type(err).__name__
             st.scan_failures += 1
             st.scan_errors[kind] = st.scan_errors.get(kind, 0) + 1
-            log.log(
-                logging.INFO if kind in ("ScanBusy", "ScanAborted") else logging.WARNING,
-                "t=%.3f: scan failed (%s): %s",
-                event.t_s,
-                kind,
-                err,
-            )
+            if kind != self._failing:  # once at the start of a spell (or a change of kind)
+                log.log(
+                    logging.INFO if kind in ("ScanBusy", "ScanAborted") else logging.WARNING,
+                    "t=%.3f: scan failed (%s): %s (said again when scans work)",
+                    event.t_s,
+                    kind,
+                    err,
+                )
+                self._failing = kind
+            self._failing_n += 1
             return []
+        if self._failing is not None:  # and once at its end
+            log.log(
+                logging.INFO if self._failing in ("ScanBusy", "ScanAborted") else logging.WARNING,
+                "t=%.3f: scans work again after %d failed",
+                event.t_s,
+                self._failing_n,
+            )
+            self._failing, self._failing_n = None, 0
         st.scans += 1
         raw = scan.rss()
         if not raw:
@@ -453,13 +467,16 @@ class Localizer:
         if self.skip_stale and identical:
             st.stale_scans += 1
             st.stale_bss += len(raw)
-            log.info("t=%.3f: scan identical to the previous one: stale, skipped", event.t_s)
+            self._stale("scan identical to the previous one", event.t_s)
             return []
         rss, lags = self._fresh(event, scan)
         if not rss:
             st.stale_scans += 1
-            log.info("t=%.3f: no reading newer than the previous scan: skipped", event.t_s)
+            self._stale("no reading newer than the previous scan", event.t_s)
             return []
+        if self._stale_n:
+            log.info("t=%.3f: a fresh scan after %d stale ones", event.t_s, self._stale_n)
+            self._stale_n = 0
         matched = [b for b in rss if b in self._known or b.strip().lower() in self._known]
         if not matched:
             st.scans_unmatched += 1
@@ -475,6 +492,12 @@ class Localizer:
         self.filter.update(rss)
         self._last_scan_t = event.t_s
         return [self._record(event.t_s, len(rss), len(matched), t_meas)]
+
+    def _stale(self, why: str, t_s: float) -> None:
+        """A stale scan, skipped: logged once at the start of a spell of them."""
+        if self._stale_n == 0:
+            log.info("t=%.3f: %s: stale, skipped (said again at the next fresh scan)", t_s, why)
+        self._stale_n += 1
 
     def _fresh(self, event: IwText, scan: Scan) -> tuple[dict[str, float], dict[str, float]]:
         """The scan's fresh readings (BSSID -> dBm, strongest record of a BSSID) and, for

@@ -229,7 +229,17 @@ class Daemon:
         restart = self._restart_belief()
         release_memory()
         if cfg.record.file:
-            self.recorder = RotatingRecorder(
+            self.recorder = self._open_recorder()
+        if restart is not None:  # after the recorder: the restart is the log's first record
+            self._apply_reset(restart)
+        self.publisher.start()
+        self.inputs.start()
+
+    def _open_recorder(self) -> RotatingRecorder:
+        """The ``--record`` log; ConfigError naming ``record.file`` when it cannot be opened."""
+        cfg = self.cfg
+        try:
+            return RotatingRecorder(
                 cfg.record.file,
                 cfg.robot.geometry,
                 self._record_meta(),
@@ -239,10 +249,10 @@ class Daemon:
                     self._wall(), datetime.UTC
                 ).isoformat(timespec="seconds"),
             )
-        if restart is not None:  # after the recorder: the restart is the log's first record
-            self._apply_reset(restart)
-        self.publisher.start()
-        self.inputs.start()
+        except OSError as err:
+            raise ConfigError(
+                f"record.file: cannot write {cfg.record.file}: {err.strerror or err}"
+            ) from None
 
     def _record_meta(self) -> dict[str, Any]:
         cfg = self.cfg
@@ -519,13 +529,12 @@ class Daemon:
         h = self._health(now) if self.localizer is not None else None
         return status_line(h, self._inputs(), self.publisher.rate.hz(now))
 
-    def _persist(self, *, wait: bool = False) -> None:
-        """Hand the last converged pose to the state writer (the fsync is not the loop's);
-        ``wait``: write it in this thread (at shutdown)."""
+    def _saved_pose(self) -> SavedPose | None:
+        """The last converged pose as persisted (None: none since the start or a swap)."""
         rec = self._last_converged
-        if rec is None or rec is self._persisted:
-            return
-        saved = SavedPose(
+        if rec is None:
+            return None
+        return SavedPose(
             self.cfg.robot.id,
             self.map_hash,
             rec.t_s + self.offset_s,
@@ -534,8 +543,16 @@ class Daemon:
             rec.pose.theta,
             tuple(float(v) for v in rec.pose.cov.reshape(-1)),
         )
+
+    def _persist(self) -> None:
+        """Hand the last converged pose, if new, to the state writer (the fsync is not the
+        loop's)."""
+        rec = self._last_converged
+        saved = self._saved_pose()
+        if saved is None or rec is self._persisted:
+            return
         self._persisted = rec
-        self.state_writer.submit(Path(self.cfg.state.dir), saved, wait=wait)
+        self.state_writer.submit(Path(self.cfg.state.dir), saved)
 
     # -- reload -----------------------------------------------------------------------------
 
@@ -644,9 +661,10 @@ class Daemon:
     def _shutdown(self, *, publish: bool) -> None:
         self.inputs.stop()
         if self.localizer is not None:
-            self.state_writer.stop()
-            self._persisted = None  # the writer may have dropped its last job: write it here
-            self._persist(wait=True)
+            saved = self._saved_pose()  # again: the writer's last job may have failed
+            final = None if saved is None else (Path(self.cfg.state.dir), saved)
+            if not self.state_writer.close(final):
+                log.warning("the pose is still being written (slow storage); not waiting")
         self.publisher.stop(self._wall() if publish else None)
         if self.recorder is not None:
             self.recorder.close()

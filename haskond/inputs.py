@@ -76,12 +76,16 @@ class ScanThread:
             try:
                 run = self.scanner.capture()
             except ScanError as err:
+                if self._stop.is_set():
+                    break
                 self._set_state(type(err).__name__, str(err))
             except Exception as err:  # a bug in a thread must not go silent
                 self._stats.scan_thread_errors += 1
                 log.exception("scanner thread error")
                 self._set_state("error", str(err))
             else:
+                if self._stop.is_set():
+                    break  # stopping: an iw that SIGTERM killed is not a scan failure
                 self._put(run)
                 try:
                     raise_for_run(run)

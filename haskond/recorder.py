@@ -185,6 +185,7 @@ class RotatingRecorder:
     """Session log of the consumed events, rotated by size: ``FILE``, ``FILE.1`` ... ``FILE.keep``.
 
     Each file is a complete session log (its own header, the same ``meta`` plus ``part``).
+    A non-empty ``FILE`` from an earlier run is shifted to ``FILE.1`` first: never truncated.
     :meth:`write` returns the event as written (a timestamp may be raised to keep the log
     monotonic): the core consumes exactly that, so a replay gives the same poses.
     """
@@ -209,6 +210,8 @@ class RotatingRecorder:
         self.rotations = 0
         self._f: IO[str] | None = None
         self._writer: SessionWriter | None = None
+        if self.path.exists() and self.path.stat().st_size > 0:
+            self._shift()  # a previous run's log: kept as FILE.1, never truncated
         self._open()
 
     def _open(self) -> None:
@@ -228,14 +231,18 @@ class RotatingRecorder:
     def rotate(self) -> None:
         """Close the current file, shift the old ones up by one, start a new file."""
         self.close()
+        self._shift()
+        self.part += 1
+        self.rotations += 1
+        self._open()
+
+    def _shift(self) -> None:
+        """``FILE.k`` -> ``FILE.k+1`` (the one beyond ``keep`` dropped), ``FILE`` -> ``FILE.1``."""
         for k in range(self.keep - 1, 0, -1):
             src = self.path.with_name(f"{self.path.name}.{k}")
             if src.exists():
                 os.replace(src, self.path.with_name(f"{self.path.name}.{k + 1}"))
         os.replace(self.path, self.path.with_name(f"{self.path.name}.1"))
-        self.part += 1
-        self.rotations += 1
-        self._open()
 
     def close(self) -> None:
         """Close the current file (idempotent)."""

@@ -7,6 +7,7 @@ and :class:`StateWriter`, the one thread that writes ``pose.json`` (``docs/daemo
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import logging
 import os
@@ -20,6 +21,7 @@ from haskond.service import release_memory
 log = logging.getLogger(__name__)
 
 STATE_FILE = "pose.json"
+_WRITES = itertools.count()
 INITIALPOSE_FILE = "initialpose.json"
 """The last initial pose applied (its payload's SHA-256 and when): a retained copy of it
 that the broker sends again on a restart or a reconnect is not applied twice."""
@@ -35,7 +37,9 @@ class PersistCounters(Protocol):
 def write_atomic(path: Path, text: str) -> None:
     """Replace ``path`` with ``text``: temp file in the same directory, fsync, rename, fsync
     the directory. A crash leaves the old or the new file, never a torn one."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    # one temp name per write: two writers (or a writer the caller gave up waiting for)
+    # must never rename each other's file away
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{next(_WRITES)}.tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
@@ -97,10 +101,11 @@ def write_applied_initialpose(state_dir: Path, sha256: str, wall_s: float) -> bo
 
 
 class StateWriter:
-    """Writes the persisted pose in its own thread (newest wins), then trims the heap.
+    """The one writer of the persisted pose: its own thread (newest wins), then trims the heap.
 
     The core loop only hands over a :class:`SavedPose`: an fsync on a slow SD card must not
-    delay the poses.
+    delay the poses. At shutdown :meth:`close` hands the final pose to the same thread, so
+    no two writes of ``pose.json`` ever run at once.
     """
 
     def __init__(self, stats: PersistCounters) -> None:
@@ -108,35 +113,47 @@ class StateWriter:
         self._lock = threading.Lock()
         self._job: tuple[Path, SavedPose] | None = None
         self._wake = threading.Event()
-        self._stop = threading.Event()
+        self._closing = threading.Event()
         self._thread: threading.Thread | None = None
 
-    def submit(self, state_dir: Path, saved: SavedPose, *, wait: bool = False) -> None:
-        """Queue ``saved`` for ``state_dir`` (replacing an unwritten one); ``wait``: write now."""
-        if wait:
-            self._write(state_dir, saved)
-            return
+    def submit(self, state_dir: Path, saved: SavedPose) -> None:
+        """Queue ``saved`` for ``state_dir`` (replacing an unwritten one)."""
         with self._lock:
             self._job = (state_dir, saved)
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="state-writer", daemon=True)
-            self._thread.start()
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="state-writer", daemon=True)
+                self._thread.start()
         self._wake.set()
 
-    def stop(self) -> None:
-        """Stop the thread (an unwritten job is dropped: the caller writes the final one)."""
-        self._stop.set()
+    def close(self, final: tuple[Path, SavedPose] | None, timeout_s: float = 2.0) -> bool:
+        """Write ``final`` (replacing an unwritten job) and stop; True when all is written
+        within ``timeout_s`` (else the write goes on in the thread until the process ends)."""
+        with self._lock:
+            if final is not None:
+                self._job = final
+            thread = self._thread
+            self._closing.set()
+        if thread is None:
+            job, self._job = self._job, None
+            if job is not None:
+                self._write(*job)
+            return True
         self._wake.set()
-        if self._thread is not None:
-            self._thread.join(0.5)
+        thread.join(timeout_s)
+        return not thread.is_alive()
 
     def _run(self) -> None:
-        while not self._stop.is_set():
+        while True:
             self._wake.wait()
             self._wake.clear()
-            with self._lock:
-                job, self._job = self._job, None
-            if job is not None and not self._stop.is_set():
+            while True:
+                with self._lock:  # close() sets the final job and the flag under it too
+                    job, self._job = self._job, None
+                    closing = self._closing.is_set()
+                if job is None:
+                    if closing:
+                        return
+                    break
                 self._write(*job)
                 release_memory()
 

@@ -1,0 +1,171 @@
+"""The daemon's rooms, each on its own: the state store, the recorder, the scanner thread,
+the core's scan logging, and ``haskond run`` refusing a record file it cannot write."""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from realparts_mqtt import wait_for
+
+from bench.livesim import world_map
+from haskond.config import parse_config
+from haskond.core import Localizer
+from haskond.events import DskBytes, IwText
+from haskond.inputs import ScanThread
+from haskond.messages import SavedPose
+from haskond.odometry import DEFAULT_GEOMETRY
+from haskond.radiomap import RadioMap
+from haskond.recorder import RotatingRecorder
+from haskond.sessionlog import read_session
+from haskond.statestore import STATE_FILE, StateWriter, read_saved, write_atomic
+from haskond.wifi import parse_scan
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.timeout(90)
+
+
+def saved(x: float) -> SavedPose:
+    return SavedPose("r1", "abc", 1000.0, x, 3.0, 0.5, (0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.001))
+
+
+class Counters:
+    persisted = 0
+    persist_failures = 0
+
+
+# --------------------------------------------------------------------------- state store
+
+
+def test_concurrent_atomic_writes_never_rename_each_others_temp_file(tmp_path: Path) -> None:
+    """Two writers of one file (the writer thread still in a slow fsync while the shutdown
+    writes) each use their own temp name: no write fails, no temp file is left."""
+    path = tmp_path / STATE_FILE
+    errors: list[BaseException] = []
+
+    def writer(k: int) -> None:
+        for i in range(150):
+            try:
+                write_atomic(path, f"{k} {i}\n")
+            except OSError as err:
+                errors.append(err)
+
+    threads = [threading.Thread(target=writer, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert [p.name for p in tmp_path.iterdir()] == [STATE_FILE]
+
+
+def test_state_writer_close_writes_the_final_pose_through_its_one_thread(tmp_path: Path) -> None:
+    stats = Counters()
+    w = StateWriter(stats)  # type: ignore[arg-type]
+    w.submit(tmp_path, saved(1.0))
+    wait_for(lambda: stats.persisted == 1, "the first write")
+    assert w.close((tmp_path, saved(2.0)))
+    assert read_saved(tmp_path / STATE_FILE) == saved(2.0) and stats.persisted == 2
+    assert not any(t.name == "state-writer" for t in threading.enumerate())
+    # never started: close writes in the caller's thread
+    other = StateWriter(Counters())  # type: ignore[arg-type]
+    assert other.close((tmp_path / "b", saved(3.0)))
+    assert read_saved(tmp_path / "b" / STATE_FILE) == saved(3.0)
+
+
+# --------------------------------------------------------------------------- recorder
+
+
+def test_a_restart_with_the_same_record_file_keeps_the_previous_log(tmp_path: Path) -> None:
+    path = tmp_path / "run.jsonl"
+    runs = []
+    for run in range(2):
+        rec = RotatingRecorder(
+            path, DEFAULT_GEOMETRY, {"run": run}, max_bytes=10**6, keep=3, created=lambda: "x"
+        )
+        events = [DskBytes(100.0 * run + k, b"$ENC,%d,0,0,0*00\r\n" % k) for k in range(5)]
+        for e in events:
+            rec.write(e)
+        rec.close()
+        runs.append(events)
+    for name, run in (("run.jsonl.1", 0), ("run.jsonl", 1)):
+        with (tmp_path / name).open() as f:
+            s = read_session(f)
+            assert s.header.meta["run"] == run and list(s) == runs[run]
+
+
+def test_run_refuses_a_record_file_in_a_missing_directory(tmp_path: Path) -> None:
+    map_path = tmp_path / "map.json"
+    world_map().save(map_path)
+    target = tmp_path / "no" / "such" / "dir" / "rec.jsonl"
+    argv = [sys.executable, "-m", "haskond", "run", "--map", str(map_path), "--iface", ""]
+    argv += ["--state-dir", str(tmp_path / "st"), "--record", str(target)]
+    argv += ["--serial", str(tmp_path / "nodsk"), "--mqtt", "mqtt://127.0.0.1:1"]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0
+    assert f"record.file: cannot write {target}: No such file or directory" in done.stderr
+    assert "Traceback" not in done.stderr
+
+
+# --------------------------------------------------------------------------- scanner thread
+
+
+def test_a_scan_ending_while_stopping_is_ignored(tmp_path: Path) -> None:
+    """SIGTERM reaches the iw child too: its failed run must not be logged or enqueued."""
+    started = tmp_path / "started"
+    iw = tmp_path / "iw"
+    iw.write_text(f"#!/bin/sh\ntouch {started}\nsleep 0.5\nkill -TERM $$\n")
+    iw.chmod(0o755)
+    cfg = parse_config(f'[wifi]\niface = "wlan0"\niw = "{iw}"\n[map]\nfile = "m.json"\n')
+    got: list[object] = []
+
+    class Stats:
+        scan_thread_errors = 0
+
+    t = ScanThread(cfg, lambda e: got.append(e) or True, Stats())
+    t.start()
+    wait_for(started.exists, "iw started")
+    t.stop(timeout_s=5.0)
+    assert got == [] and t.state == "starting"
+
+
+# --------------------------------------------------------------------------- core logging
+
+
+def scan_text() -> str:
+    return (ROOT / "tests/data/iw/booyaa_iw_dev_scan_01.txt").read_text(errors="surrogateescape")
+
+
+def test_a_failing_or_stale_spell_is_logged_once_at_its_start_and_once_at_its_end(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    text = scan_text()
+    bssids = sorted({b.bssid for b in parse_scan(text)})
+    rss = np.random.default_rng(0).uniform(-85, -45, size=(4, len(bssids)))
+    positions = np.array([[2.0, 2.0], [8.0, 2.0], [2.0, 8.0], [8.0, 8.0]])
+    loc = Localizer(
+        RadioMap(positions, bssids, rss, bounds=(0.0, 0.0, 10.0, 10.0)),
+        DEFAULT_GEOMETRY,
+        n_particles=50,
+        seed=1,
+    )
+    down = "command failed: Network is down (-100)\n"
+    events = [IwText(float(t), 156, "", down, "wlan0") for t in range(10)]
+    events.append(IwText(10.0, 0, text, "", "wlan0"))
+    events += [IwText(11.0 + t, 0, text, "", "wlan0") for t in range(6)]  # identical: stale
+    events += [IwText(20.0 + t, 156, "", down, "wlan0") for t in range(5)]
+    with caplog.at_level(logging.INFO, logger="haskond.core"):
+        for e in events:
+            loc.handle(e)
+    msgs = [r.getMessage() for r in caplog.records if r.name == "haskond.core"]
+    warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert sum("scan failed (InterfaceDown)" in m for m in msgs) == 2, msgs
+    assert sum("scans work again after 10 failed" in m for m in msgs) == 1, msgs
+    assert sum("identical to the previous one" in m for m in msgs) == 1, msgs
+    assert len(warnings) == 3  # two spells start, one ends
+    assert loc.core_stats.scan_failures == 15 and loc.core_stats.stale_scans == 6
