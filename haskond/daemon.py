@@ -22,6 +22,7 @@ from __future__ import annotations
 import datetime
 import hashlib
 import logging
+import os
 import queue
 import signal
 import threading
@@ -58,9 +59,11 @@ from haskond.statestore import (
     STATE_FILE,
     StateWriter,
     read_applied_initialpose,
+    read_reload_nonce,
     read_saved,
     write_applied_initialpose,
     write_atomic,
+    write_reload_result,
 )
 
 __all__ = [
@@ -130,6 +133,8 @@ class Daemon:
         self._map_loader = MapLoader()
         self._reload_pending = False  # a SIGHUP's load runs: READY=1 follows its result
         self._load_wanted = False  # a (re)load to start as soon as none is under way
+        self._load_for_reload = False  # the wanted load is a SIGHUP's: it answers reload.json
+        self._reload_nonce: tuple[str | None] | None = None  # the running load's request
         self.inputs = Inputs(cfg, self.queue, self._put, self.stats)
         self.publisher = Publisher(
             cfg, stats=self.stats, clock=clock, offset_s=0.0, on_inbound=self._on_mqtt_message
@@ -479,6 +484,9 @@ class Daemon:
             self._apply_map(result)
         if self._load_wanted and self._map_loader.request(self.cfg):
             self._load_wanted = False  # else one is under way: asked again at the next tick
+            if self._load_for_reload:  # the request read as the load starts (docs/daemon.md)
+                self._load_for_reload = False
+                self._reload_nonce = (read_reload_nonce(Path(self.cfg.state.dir)),)
         pub = self.publisher
         if pub.status_due(now):
             pub.publish_status(now, self._health(now), self._inputs(), self._status_extra(now))
@@ -596,17 +604,28 @@ class Daemon:
         self._reload_pending = True
         self._map_retry_at = None
         self._load_wanted = True  # with the config just read, after any load under way
+        self._load_for_reload = True
 
     def _apply_map(self, result: MapResult) -> None:
         """Swap in a loaded map (the pose kept), or keep the old one and retry later."""
         loc = self.localizer
         assert loc is not None
+        ok, detail = False, f"map reload from {map_source(self.cfg)} failed: {result.error}"
         try:
             if result.radio_map is None:
                 self._map_failed(result.error)
             else:
-                self._map_loaded(loc, result.radio_map)
+                detail = self._map_loaded(loc, result.radio_map)
+                ok = True
+        except Exception as err:
+            detail = f"map swap failed: {type(err).__name__}: {err}"
+            raise
         finally:
+            if self._reload_nonce is not None:  # this load was a SIGHUP's: answer it
+                (nonce,) = self._reload_nonce
+                self._reload_nonce = None
+                state_dir = Path(self.cfg.state.dir)
+                write_reload_result(state_dir, nonce, ok, detail, self._wall(), os.getpid())
             if self._reload_pending and not self._load_wanted:
                 self._reload_pending = False
                 self.notifier.ready(self._status_line())  # ends the RELOADING=1
@@ -623,14 +642,15 @@ class Daemon:
             )
         self.map_state = "reload_failed"
 
-    def _map_loaded(self, loc: Localizer, radio_map: RadioMap) -> None:
+    def _map_loaded(self, loc: Localizer, radio_map: RadioMap) -> str:
+        """Swap ``radio_map`` in (when its content changed); returns what happened."""
         if self.map_state != "ok":
             log.warning("map reload works again")
         self.map_state = "ok"
         new_hash = radio_map.content_hash()
         if new_hash == self.map_hash:
             log.info("map unchanged (hash %s)", new_hash)
-            return
+            return f"map unchanged (hash {new_hash})"
         # through the core like a replayed swap: the logged event, resolved to this map
         self._incoming_map = (new_hash, radio_map)
         try:
@@ -645,11 +665,12 @@ class Daemon:
         self.stats.map_reloads += 1
         self._last_converged = None  # a pose on the old map must not be saved as on the new
         self._rebase(records)
-        log.warning(
-            "radio map reloaded: %d landmarks, %d APs, hash %s, pose kept",
-            *self.map_size,
-            new_hash,
+        detail = (
+            f"radio map reloaded: {self.map_size[0]} landmarks, {self.map_size[1]} APs, "
+            f"hash {new_hash}, pose kept"
         )
+        log.warning("%s", detail)
+        return detail
 
     def _map_swapped_in(self, swap: MapSwap) -> RadioMap | None:
         """The core's resolver: the map :meth:`_map_loaded` is swapping in, by its hash."""

@@ -100,6 +100,37 @@ def write_applied_initialpose(state_dir: Path, sha256: str, wall_s: float) -> bo
     return True
 
 
+RELOAD_REQUEST_FILE = "reload-request"
+"""Written by ``systemctl reload``'s helper before SIGHUP: ``{"nonce": "<hex>"}``."""
+RELOAD_RESULT_FILE = "reload.json"
+"""The daemon's answer once the reload's load ends: nonce, ok, detail, t, pid."""
+_HEX = frozenset("0123456789abcdefABCDEF")
+
+
+def read_reload_nonce(state_dir: Path) -> str | None:
+    """The nonce of ``reload-request``, or None (absent, unreadable or not hex)."""
+    try:
+        doc = json.loads((state_dir / RELOAD_REQUEST_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return None
+    nonce = doc.get("nonce") if isinstance(doc, dict) else None
+    if isinstance(nonce, str) and 0 < len(nonce) <= 128 and set(nonce) <= _HEX:
+        return nonce
+    return None
+
+
+def write_reload_result(
+    state_dir: Path, nonce: str | None, ok: bool, detail: str, t: float, pid: int
+) -> None:
+    """``reload.json``, atomically; a failure to write it is logged (the reload stands)."""
+    doc = {"nonce": nonce, "ok": ok, "detail": " ".join(detail.split()), "t": t, "pid": pid}
+    try:
+        state_dir.mkdir(parents=True, exist_ok=True)
+        write_atomic(state_dir / RELOAD_RESULT_FILE, json.dumps(doc) + "\n")
+    except OSError as err:
+        log.warning("cannot write %s: %s", state_dir / RELOAD_RESULT_FILE, err)
+
+
 class StateWriter:
     """The one writer of the persisted pose: its own thread (newest wins), then trims the heap.
 

@@ -193,6 +193,39 @@ MUTATIONS = (
         "the recovery trigger learns an outlying gap at full weight (a lost spell becomes normal)",
         (*RECOVERY_TESTS, *FILTER_TESTS),
     ),
+    # --- daemon ---
+    Mutation(
+        "will-not-retained",
+        "haskond/mqtt.py",
+        r"c\.will_set\(will\.topic, will\.payload, qos=will\.qos, retain=True\)",
+        "c.will_set(will.topic, will.payload, qos=will.qos, retain=False)",
+        "the last will published with retain=False (a later subscriber never sees offline)",
+        ("tests/test_mqtt.py",),
+    ),
+    Mutation(
+        "status-not-retained",
+        "haskond/publisher.py",
+        r"self\.link\.publish\(self\.topics\.status, dumps\(msg\), qos=1, retain=True\)",
+        "self.link.publish(self.topics.status, dumps(msg), qos=1, retain=False)",
+        "the online status published with retain=False (a later subscriber waits for it)",
+        ("tests/test_daemon_rooms.py",),
+    ),
+    Mutation(
+        "persist-unconverged",
+        "haskond/daemon.py",
+        r"if rec\.pose\.converged:\n(\s+)self\._last_converged = rec",
+        r"if True:\n\1self._last_converged = rec",
+        "every pose record persisted, not only converged ones",
+        ("tests/test_daemon_rooms.py",),
+    ),
+    Mutation(
+        "initialpose-keeps-converged-memory",
+        "haskond/daemon.py",
+        r"\n\s+self\.localization\.reset\(\)",
+        "",
+        "an initial pose no longer clears the 'was converged' memory (the next pose says lost)",
+        ("tests/test_daemon_rooms.py",),
+    ),
 )
 
 

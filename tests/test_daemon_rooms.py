@@ -3,25 +3,30 @@ the core's scan logging, and ``haskond run`` refusing a record file it cannot wr
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from realparts_mqtt import wait_for
+from realparts_mqtt import Subscriber, wait_for
 
-from bench.livesim import world_map
+from bench.livesim import Mosquitto, PtyDsk, free_port, mosquitto_path, simulate_laps, world_map
 from haskond.config import parse_config
 from haskond.core import Localizer
+from haskond.daemon import Daemon
 from haskond.events import DskBytes, IwText
 from haskond.inputs import ScanThread
 from haskond.messages import SavedPose
 from haskond.odometry import DEFAULT_GEOMETRY
 from haskond.radiomap import RadioMap
 from haskond.recorder import RotatingRecorder
+from haskond.service import Notifier
 from haskond.sessionlog import read_session
 from haskond.statestore import STATE_FILE, StateWriter, read_saved, write_atomic
 from haskond.wifi import parse_scan
@@ -169,3 +174,131 @@ def test_a_failing_or_stale_spell_is_logged_once_at_its_start_and_once_at_its_en
     assert sum("identical to the previous one" in m for m in msgs) == 1, msgs
     assert len(warnings) == 3  # two spells start, one ends
     assert loc.core_stats.scan_failures == 15 and loc.core_stats.stale_scans == 6
+
+
+# --------------------------------------------------------------------------- in process
+
+
+def daemon_config(tmp: Path, port: int, dsk: Path) -> str:
+    return f"""
+[robot]
+id = "rooms"
+[serial]
+port = "{dsk}"
+[wifi]
+iface = ""
+[map]
+file = "{tmp / "map.json"}"
+reload_retry_s = 600
+[filter]
+particles = 300
+publish = "predict"
+[mqtt]
+url = "mqtt://127.0.0.1:{port}"
+status_interval_s = 0.2
+reconnect_min_s = 0.1
+reconnect_max_s = 0.3
+pose_rate_hz = 50.0
+[state]
+dir = "{tmp / "state"}"
+persist_interval_s = 0.1
+"""
+
+
+def start_daemon(tmp: Path, port: int, dsk: Path) -> tuple[Daemon, threading.Thread]:
+    daemon = Daemon(parse_config(daemon_config(tmp, port, dsk)), notifier=Notifier({}))
+    thread = threading.Thread(target=daemon.run, daemon=True)
+    thread.start()
+    wait_for(lambda: daemon.localizer is not None, "the daemon started")
+    return daemon, thread
+
+
+def stop_daemon(daemon: Daemon, thread: threading.Thread) -> None:
+    daemon.request_stop()
+    thread.join(10.0)
+    assert not thread.is_alive()
+
+
+def test_each_reload_answers_its_request_in_reload_json(tmp_path: Path) -> None:
+    """The contract of a synchronous ``systemctl reload``: the nonce of ``reload-request``
+    read when the load starts, ``reload.json`` written when it ends, good map or bad."""
+    world_map().save(tmp_path / "map.json")
+    state = tmp_path / "state"
+    daemon, thread = start_daemon(tmp_path, free_port(), tmp_path / "nodsk")
+    request, result = state / "reload-request", state / "reload.json"
+
+    def reload(request_text: str | None) -> dict[str, object]:
+        result.unlink(missing_ok=True)
+        if request_text is None:
+            request.unlink(missing_ok=True)
+        else:
+            state.mkdir(exist_ok=True)
+            request.write_text(request_text)
+        daemon.request_reload()
+        got: dict[str, object] = wait_for(
+            lambda: result.exists() and json.loads(result.read_text()), "reload.json"
+        )
+        return got
+
+    try:
+        first = reload('{"nonce": "ab12"}')
+        assert first["nonce"] == "ab12" and first["ok"] is True and first["pid"] == os.getpid()
+        assert "unchanged" in str(first["detail"]) and isinstance(first["t"], float)
+        (tmp_path / "map.json").write_text("{not a map")
+        bad = reload('{"nonce": "cd34"}')
+        assert bad["nonce"] == "cd34" and bad["ok"] is False
+        assert "map.json" in str(bad["detail"]) and "\n" not in str(bad["detail"])
+        assert reload("garbage")["nonce"] is None
+        world_map(seed=1).save(tmp_path / "map.json")
+        swapped = reload(None)
+        assert swapped["nonce"] is None and swapped["ok"] is True
+        assert "reloaded" in str(swapped["detail"]) and daemon.stats.map_reloads == 1
+    finally:
+        stop_daemon(daemon, thread)
+
+
+def test_retained_status_no_pose_saved_before_convergence_and_reset_is_not_lost(
+    tmp_path: Path,
+) -> None:
+    if mosquitto_path() is None:
+        pytest.skip("mosquitto not installed (apt-get install mosquitto)")
+    world_map().save(tmp_path / "map.json")
+    broker = Mosquitto(tmp_path / "broker").start()
+    dsk = PtyDsk(tmp_path / "dsk", simulate_laps(120.0, speed_mps=0.5)).start(time.monotonic())
+    daemon, thread = start_daemon(tmp_path, broker.port, tmp_path / "dsk")
+    sub = Subscriber(broker.port, ["rfkon/rooms/#"])
+    late = None
+    try:
+        # odometry only: never converged, so nothing may be persisted, tick after tick
+        wait_for(lambda: len(sub.json_of("/pose")) >= 3, "poses")
+        for _ in range(3):
+            due = daemon._next_persist
+            wait_for(lambda due=due: daemon._next_persist > due, "a persistence tick")
+        assert not all(p["converged"] for p in sub.json_of("/pose"))
+        assert not (tmp_path / "state" / "pose.json").exists() and daemon.stats.persisted == 0
+        # a subscriber joining later gets the online status at once, retained
+        late = Subscriber(broker.port, ["rfkon/rooms/status"])
+        first = wait_for(lambda: late.messages, "the retained status")[0]
+        assert first[3] is True and json.loads(first[2])["state"] == "online"
+        # converged by a tight initial pose, then a wide one: not converged, and not lost
+        tight = {"x": 7.0, "y": 8.0, "theta": 1.0, "cov": [0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01]}
+        sub.client.publish("rfkon/rooms/initialpose", json.dumps(tight).encode(), qos=1)
+        wait_for(
+            lambda: any(p["localization"] == "converged" for p in sub.json_of("/pose")),
+            "a converged pose",
+        )
+        n = len(sub.json_of("/pose"))
+        wide = {"x": 3.0, "y": 3.0, "theta": 0.0, "cov": [9.0, 0, 0, 0, 9.0, 0, 0, 0, 3.0]}
+        sub.client.publish("rfkon/rooms/initialpose", json.dumps(wide).encode(), qos=1)
+        after = wait_for(
+            lambda: [p for p in sub.json_of("/pose")[n:] if not p["converged"]],
+            "a pose after the wide initial pose",
+        )
+        assert after[0]["localization"] == "global" and after[0]["lost"] is False
+    finally:
+        stop_daemon(daemon, thread)
+        for s in (sub, late):
+            if s is not None:
+                s.close()
+        broker.stop()
+        dsk.stop()

@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -90,10 +91,18 @@ def test_a_failing_callback_never_stops_the_link(mosquitto: Mosquitto) -> None: 
         assert a.wait_connected(10)
         wait_for(a.service, "subscribed")
         wait_for(lambda: sub.connects, "the sender")
+
+        def subscribed() -> bool:  # until the broker has the subscription: probes
+            sub.client.publish("rfkon/r1/initialpose", b"probe", qos=1)
+            time.sleep(0.05)
+            return bool(got)
+
+        wait_for(subscribed, "the subscription in place")
+        got.clear()
         for payload in (b"boom", b"boom", b"ok"):
             sub.client.publish("rfkon/r1/initialpose", payload, qos=1)
-        wait_for(lambda: got, "the message after the failures")
-        assert [m.payload for m in got] == [b"ok"] and got[0].retained is False
+        wait_for(lambda: [m for m in got if m.payload == b"ok"], "the message after the failures")
+        assert got[-1].payload == b"ok" and got[-1].retained is False
         assert a.stats.callback_errors == 2 and a.connected
     finally:
         a.stop()
@@ -130,6 +139,13 @@ def test_last_will_on_a_crash(mosquitto: Mosquitto, tmp_path: Path) -> None:  # 
         assert states[-1]["reason"] == "connection lost"
     finally:
         sub.close()
+    # a subscriber that joins later gets the will at once, retained
+    late = Subscriber(mosquitto.port, ["rfkon/c/status"])
+    try:
+        msgs = late.wait_for(lambda: late.messages, "the retained will")
+        assert msgs[0][3] is True and json.loads(msgs[0][2])["state"] == "offline"
+    finally:
+        late.close()
 
 
 def test_broker_down_at_start_then_up(tmp_path: Path) -> None:
