@@ -36,11 +36,11 @@ from typing import Any
 from haskond import __version__
 from haskond.config import Config, changed_keys, parse_config
 from haskond.core import Localizer, PoseRecord
-from haskond.errors import ConfigError, SessionLogError
+from haskond.errors import ConfigError, MapStoreError, SessionLogError
 from haskond.events import DskBytes, Event, MapSwap, PoseReset
 from haskond.health import DaemonStats, LocalizationState, LogLimiter, health, status_line
 from haskond.inputs import Inputs
-from haskond.mapsource import MapLoader, MapResult, load_map, map_source
+from haskond.mapsource import MapCache, MapLoader, MapResult, load_map, map_source
 from haskond.messages import (
     Health,
     InitialPose,
@@ -130,7 +130,9 @@ class Daemon:
         self.map_state = "ok"
         self.map_size = (0, 0)  # landmarks, APs of the map in use
         self._map_retry_at: float | None = None
-        self._map_loader = MapLoader()
+        self.map_cache = MapCache(Path(cfg.state.dir), wall_clock)
+        self._map_loader = MapLoader(self.map_cache.fetch)
+        self._map_cached_wall_s: float | None = None  # running on the cached map since
         self._reload_pending = False  # a SIGHUP's load runs: READY=1 follows its result
         self._load_wanted = False  # a (re)load to start as soon as none is under way
         self._load_for_reload = False  # the wanted load is a SIGHUP's: it answers reload.json
@@ -209,7 +211,7 @@ class Daemon:
         limit_arenas()
         self.offset_s = self._wall() - self._clock()
         self.publisher.offset_s = self.offset_s
-        radio_map = load_map(cfg)  # errors end the start-up: nothing to localise against
+        radio_map = self._first_map()
         self.map_hash = radio_map.content_hash()
         self.map_size = (radio_map.n_landmarks, radio_map.n_aps)
         log.info(
@@ -258,6 +260,31 @@ class Daemon:
             raise ConfigError(
                 f"record.file: cannot write {cfg.record.file}: {err.strerror or err}"
             ) from None
+
+    def _first_map(self) -> RadioMap:
+        """The start-up map: from its source, else (MongoDB unreachable) the cached last good
+        one, switched from when the source answers (retried every ``map.reload_retry_s``).
+        Other errors end the start-up: there is nothing to localise against."""
+        cfg = self.cfg
+        try:
+            return self.map_cache.fetch(cfg)
+        except MapStoreError as err:
+            cached = self.map_cache.load(cfg)
+            if cached is None:
+                raise
+            age_s = max(0.0, self._wall() - cached.saved_wall_s)
+            log.error(
+                "map source %s unreachable (%s): starting from the map cached %.0f s ago; "
+                "switching when it answers (retry every %g s)",
+                map_source(cfg),
+                err,
+                age_s,
+                cfg.map.reload_retry_s,
+            )
+            self.map_state = "cached"
+            self._map_cached_wall_s = cached.saved_wall_s
+            self._map_retry_at = self._clock() + cfg.map.reload_retry_s
+            return cached.radio_map
 
     def _record_meta(self) -> dict[str, Any]:
         cfg = self.cfg
@@ -523,6 +550,12 @@ class Daemon:
             "ess": loc.filter.ess,
             "pose_rate_hz": self.publisher.rate.hz(now),
             "started_from": self.started_from,
+            "map_cache": None
+            if self._map_cached_wall_s is None
+            else {
+                "saved": self._map_cached_wall_s,
+                "age_s": round(max(0.0, self._wall() - self._map_cached_wall_s), 1),
+            },
             "counters": {
                 **asdict(self.stats),
                 "serial_reconnects": link.reconnects if link else 0,
@@ -633,6 +666,8 @@ class Daemon:
     def _map_failed(self, err: Exception | None) -> None:
         self.stats.map_reload_failures += 1
         self._map_retry_at = self._clock() + self.cfg.map.reload_retry_s
+        if self.map_state == "cached":  # said at the start; still on the cached map
+            return
         if self.map_state == "ok":
             log.error(
                 "map reload from %s failed (keeping the current map, retrying every %g s): %s",
@@ -644,7 +679,12 @@ class Daemon:
 
     def _map_loaded(self, loc: Localizer, radio_map: RadioMap) -> str:
         """Swap ``radio_map`` in (when its content changed); returns what happened."""
-        if self.map_state != "ok":
+        if self.map_state == "cached":
+            log.warning(
+                "map source %s answers: switching from the cached map", map_source(self.cfg)
+            )
+            self._map_cached_wall_s = None
+        elif self.map_state != "ok":
             log.warning("map reload works again")
         self.map_state = "ok"
         new_hash = radio_map.content_hash()
