@@ -27,6 +27,7 @@ class DaemonStats:
     rate_limited: int = 0  # records not published: within 1/pose_rate_hz of the last one
     odometry_poses: int = 0  # extrapolated poses published between filter poses
     offline_replaced: int = 0  # pose messages replaced while the broker was unreachable
+    unpublishable_poses: int = 0  # poses JSON cannot hold (NaN/inf): dropped
     initialposes: int = 0
     initialposes_rejected: int = 0  # bad payloads (the reason is logged, rate-limited)
     initialposes_retained_skipped: int = 0  # retained copies of a pose applied before

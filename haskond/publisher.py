@@ -140,7 +140,13 @@ class Publisher:
             matched_aps=matched_aps,
             source=source,
         )
-        payload = dumps(msg)
+        try:
+            payload = dumps(msg)
+        except ValueError as err:  # NaN/inf from the filter: a bug, but not a crash
+            self._stats.unpublishable_poses += 1
+            if self._stats.unpublishable_poses == 1:
+                log.error("pose not publishable (dropped, counted from now on): %s", err)
+            return
         link = self.link  # None while starting: the pose waits for the connection
         if link is not None and link.publish(self.topics.pose, payload, qos=self.cfg.mqtt.qos):
             self._stats.published += 1

@@ -21,9 +21,12 @@ from haskond.config import parse_config
 from haskond.core import Localizer
 from haskond.daemon import Daemon
 from haskond.events import DskBytes, IwText
+from haskond.health import DaemonStats
 from haskond.inputs import ScanThread
-from haskond.messages import SavedPose
+from haskond.messages import Health, SavedPose
 from haskond.odometry import DEFAULT_GEOMETRY
+from haskond.pose import Pose
+from haskond.publisher import Publisher
 from haskond.radiomap import RadioMap
 from haskond.recorder import RotatingRecorder
 from haskond.service import Notifier
@@ -302,3 +305,15 @@ def test_retained_status_no_pose_saved_before_convergence_and_reset_is_not_lost(
                 s.close()
         broker.stop()
         dsk.stop()
+
+
+def test_a_pose_json_cannot_hold_is_dropped_and_counted_not_a_crash() -> None:
+    cfg = parse_config('[map]\nfile = "m.json"\n')
+    stats = DaemonStats()
+    pub = Publisher(cfg, stats=stats, clock=lambda: 0.0, offset_s=0.0, on_inbound=lambda m: None)
+    health = Health("global", None, None, 0, 0)
+    pub.publish_pose(Pose(float("nan"), 1.0, 0.0), 1.0, 0, "filter", health)
+    assert stats.unpublishable_poses == 1 and stats.offline_replaced == 0
+    pub.publish_pose(Pose(1.0, 1.0, 0.0), 2.0, 0, "filter", health)  # waits for the broker
+    pub.publish_pose(Pose(2.0, 1.0, 0.0), 3.0, 0, "filter", health)
+    assert stats.offline_replaced == 1 and stats.unpublishable_poses == 1
