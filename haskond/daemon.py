@@ -22,7 +22,6 @@ from __future__ import annotations
 import datetime
 import hashlib
 import logging
-import os
 import queue
 import signal
 import threading
@@ -36,11 +35,11 @@ from typing import Any
 from haskond import __version__
 from haskond.config import Config, changed_keys, parse_config
 from haskond.core import Localizer, PoseRecord
-from haskond.errors import ConfigError, MapStoreError, SessionLogError
+from haskond.errors import ConfigError, SessionLogError
 from haskond.events import DskBytes, Event, MapSwap, PoseReset
 from haskond.health import DaemonStats, LocalizationState, LogLimiter, health, status_line
 from haskond.inputs import Inputs
-from haskond.mapsource import MapCache, MapLoader, MapResult, load_map, map_source
+from haskond.mapsource import MapResult, MapSource, load_map, map_source
 from haskond.messages import (
     Health,
     InitialPose,
@@ -59,11 +58,9 @@ from haskond.statestore import (
     STATE_FILE,
     StateWriter,
     read_applied_initialpose,
-    read_reload_nonce,
     read_saved,
     write_applied_initialpose,
     write_atomic,
-    write_reload_result,
 )
 
 __all__ = [
@@ -126,17 +123,8 @@ class Daemon:
         self._reload = threading.Event()
         self.offset_s = 0.0  # wall minus monotonic, taken once
         self.localizer: Localizer | None = None
-        self.map_hash = ""
-        self.map_state = "ok"
-        self.map_size = (0, 0)  # landmarks, APs of the map in use
-        self._map_retry_at: float | None = None
-        self.map_cache = MapCache(Path(cfg.state.dir), wall_clock)
-        self._map_loader = MapLoader(self.map_cache.fetch)
-        self._map_cached_wall_s: float | None = None  # running on the cached map since
+        self.maps = MapSource(Path(cfg.state.dir), clock=clock, wall_clock=wall_clock)
         self._reload_pending = False  # a SIGHUP's load runs: READY=1 follows its result
-        self._load_wanted = False  # a (re)load to start as soon as none is under way
-        self._load_for_reload = False  # the wanted load is a SIGHUP's: it answers reload.json
-        self._reload_nonce: tuple[str | None] | None = None  # the running load's request
         self.inputs = Inputs(cfg, self.queue, self._put, self.stats)
         self.publisher = Publisher(
             cfg, stats=self.stats, clock=clock, offset_s=0.0, on_inbound=self._on_mqtt_message
@@ -211,15 +199,13 @@ class Daemon:
         limit_arenas()
         self.offset_s = self._wall() - self._clock()
         self.publisher.offset_s = self.offset_s
-        radio_map = self._first_map()
-        self.map_hash = radio_map.content_hash()
-        self.map_size = (radio_map.n_landmarks, radio_map.n_aps)
+        radio_map = self.maps.first(cfg)  # no map, no cache: the start ends (nothing to do)
         log.info(
             "radio map %s: %d landmarks, %d APs, hash %s",
             map_source(cfg),
             radio_map.n_landmarks,
             radio_map.n_aps,
-            self.map_hash,
+            self.maps.map_hash,
         )
         self.localizer = Localizer(
             radio_map,
@@ -261,31 +247,6 @@ class Daemon:
                 f"record.file: cannot write {cfg.record.file}: {err.strerror or err}"
             ) from None
 
-    def _first_map(self) -> RadioMap:
-        """The start-up map: from its source, else (MongoDB unreachable) the cached last good
-        one, switched from when the source answers (retried every ``map.reload_retry_s``).
-        Other errors end the start-up: there is nothing to localise against."""
-        cfg = self.cfg
-        try:
-            return self.map_cache.fetch(cfg)
-        except MapStoreError as err:
-            cached = self.map_cache.load(cfg)
-            if cached is None:
-                raise
-            age_s = max(0.0, self._wall() - cached.saved_wall_s)
-            log.error(
-                "map source %s unreachable (%s): starting from the map cached %.0f s ago; "
-                "switching when it answers (retry every %g s)",
-                map_source(cfg),
-                err,
-                age_s,
-                cfg.map.reload_retry_s,
-            )
-            self.map_state = "cached"
-            self._map_cached_wall_s = cached.saved_wall_s
-            self._map_retry_at = self._clock() + cfg.map.reload_retry_s
-            return cached.radio_map
-
     def _record_meta(self) -> dict[str, Any]:
         cfg = self.cfg
         return {
@@ -295,7 +256,7 @@ class Daemon:
             "wall_minus_monotonic_s": self.offset_s,
             "serial": cfg.serial.port,
             "iface": cfg.wifi.iface,
-            "map_hash": self.map_hash,
+            "map_hash": self.maps.map_hash,
             "particles": cfg.filter.particles,
             "seed": cfg.filter.seed,
             "filter_options": {k: v for k, v in cfg.filter.filter_options().items()},
@@ -313,7 +274,7 @@ class Daemon:
         initial, why = restart_belief(
             saved,
             robot=self.cfg.robot.id,
-            map_hash=self.map_hash,
+            map_hash=self.maps.map_hash,
             now_wall_s=self._wall(),
             max_age_s=self.cfg.state.max_age_s,
         )
@@ -503,17 +464,10 @@ class Daemon:
         if self._reload.is_set():
             self._reload.clear()
             self._do_reload()
-        elif self._map_retry_at is not None and now >= self._map_retry_at:
-            self._map_retry_at = None
-            self._load_wanted = True
-        result = self._map_loader.take()
+        result = self.maps.take(now)
         if result is not None:
             self._apply_map(result)
-        if self._load_wanted and self._map_loader.request(self.cfg):
-            self._load_wanted = False  # else one is under way: asked again at the next tick
-            if self._load_for_reload:  # the request read as the load starts (docs/daemon.md)
-                self._load_for_reload = False
-                self._reload_nonce = (read_reload_nonce(Path(self.cfg.state.dir)),)
+        self.maps.start_wanted(self.cfg)
         pub = self.publisher
         if pub.status_due(now):
             pub.publish_status(now, self._health(now), self._inputs(), self._status_extra(now))
@@ -532,7 +486,7 @@ class Daemon:
     def _inputs(self) -> dict[str, str]:
         return {
             **self.inputs.states(),
-            "map": self.map_state,
+            "map": self.maps.state,
             "mqtt": "ok" if self.publisher.connected else "down",
         }
 
@@ -543,19 +497,11 @@ class Daemon:
         mq = self.publisher.snapshot()
         return {
             "version": __version__,
-            "map_hash": self.map_hash,
-            "map_landmarks": self.map_size[0],
-            "map_aps": self.map_size[1],
+            **self.maps.status(),
             "n_particles": loc.filter.n,
             "ess": loc.filter.ess,
             "pose_rate_hz": self.publisher.rate.hz(now),
             "started_from": self.started_from,
-            "map_cache": None
-            if self._map_cached_wall_s is None
-            else {
-                "saved": self._map_cached_wall_s,
-                "age_s": round(max(0.0, self._wall() - self._map_cached_wall_s), 1),
-            },
             "counters": {
                 **asdict(self.stats),
                 "serial_reconnects": link.reconnects if link else 0,
@@ -577,7 +523,7 @@ class Daemon:
             return None
         return SavedPose(
             self.cfg.robot.id,
-            self.map_hash,
+            self.maps.map_hash,
             rec.t_s + self.offset_s,
             rec.pose.x,
             rec.pose.y,
@@ -635,9 +581,7 @@ class Daemon:
             self.publisher.cfg = self.cfg
             logging.getLogger("haskond").setLevel(new.log.level.upper())
         self._reload_pending = True
-        self._map_retry_at = None
-        self._load_wanted = True  # with the config just read, after any load under way
-        self._load_for_reload = True
+        self.maps.request_reload()  # with the config just read, after any load under way
 
     def _apply_map(self, result: MapResult) -> None:
         """Swap in a loaded map (the pose kept), or keep the old one and retry later."""
@@ -646,7 +590,8 @@ class Daemon:
         ok, detail = False, f"map reload from {map_source(self.cfg)} failed: {result.error}"
         try:
             if result.radio_map is None:
-                self._map_failed(result.error)
+                self.stats.map_reload_failures += 1
+                self.maps.failed(self.cfg, result.error)
             else:
                 detail = self._map_loaded(loc, result.radio_map)
                 ok = True
@@ -654,43 +599,16 @@ class Daemon:
             detail = f"map swap failed: {type(err).__name__}: {err}"
             raise
         finally:
-            if self._reload_nonce is not None:  # this load was a SIGHUP's: answer it
-                (nonce,) = self._reload_nonce
-                self._reload_nonce = None
-                state_dir = Path(self.cfg.state.dir)
-                write_reload_result(state_dir, nonce, ok, detail, self._wall(), os.getpid())
-            if self._reload_pending and not self._load_wanted:
+            self.maps.answer(ok, detail)  # when the load was a SIGHUP's (reload.json)
+            if self._reload_pending and not self.maps.load_wanted:
                 self._reload_pending = False
                 self.notifier.ready(self._status_line())  # ends the RELOADING=1
 
-    def _map_failed(self, err: Exception | None) -> None:
-        self.stats.map_reload_failures += 1
-        self._map_retry_at = self._clock() + self.cfg.map.reload_retry_s
-        if self.map_state == "cached":  # said at the start; still on the cached map
-            return
-        if self.map_state == "ok":
-            log.error(
-                "map reload from %s failed (keeping the current map, retrying every %g s): %s",
-                map_source(self.cfg),
-                self.cfg.map.reload_retry_s,
-                err,
-            )
-        self.map_state = "reload_failed"
-
     def _map_loaded(self, loc: Localizer, radio_map: RadioMap) -> str:
         """Swap ``radio_map`` in (when its content changed); returns what happened."""
-        if self.map_state == "cached":
-            log.warning(
-                "map source %s answers: switching from the cached map", map_source(self.cfg)
-            )
-            self._map_cached_wall_s = None
-        elif self.map_state != "ok":
-            log.warning("map reload works again")
-        self.map_state = "ok"
-        new_hash = radio_map.content_hash()
-        if new_hash == self.map_hash:
-            log.info("map unchanged (hash %s)", new_hash)
-            return f"map unchanged (hash {new_hash})"
+        new_hash = self.maps.loaded(self.cfg, radio_map)
+        if new_hash is None:
+            return f"map unchanged (hash {self.maps.map_hash})"
         # through the core like a replayed swap: the logged event, resolved to this map
         self._incoming_map = (new_hash, radio_map)
         try:
@@ -698,15 +616,14 @@ class Daemon:
             records = loc.handle(self._log_event(swap))
         finally:
             self._incoming_map = None
-        self.map_size = (radio_map.n_landmarks, radio_map.n_aps)
+        self.maps.swapped(new_hash, (radio_map.n_landmarks, radio_map.n_aps))
         del radio_map
         release_memory()
-        self.map_hash = new_hash
         self.stats.map_reloads += 1
         self._last_converged = None  # a pose on the old map must not be saved as on the new
         self._rebase(records)
         detail = (
-            f"radio map reloaded: {self.map_size[0]} landmarks, {self.map_size[1]} APs, "
+            f"radio map reloaded: {self.maps.size[0]} landmarks, {self.maps.size[1]} APs, "
             f"hash {new_hash}, pose kept"
         )
         log.warning("%s", detail)

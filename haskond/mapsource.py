@@ -11,16 +11,18 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from haskond.config import Config
 from haskond.configspec import redact_uri
-from haskond.errors import HaskondError, RadioMapError
+from haskond.errors import HaskondError, MapStoreError, RadioMapError
 from haskond.radiomap import RadioMap
-from haskond.statestore import write_atomic
+from haskond.statestore import read_reload_nonce, write_atomic, write_reload_result
 
 log = logging.getLogger(__name__)
 
@@ -190,3 +192,141 @@ class MapCache:
         if isinstance(saved, bool) or not isinstance(saved, int | float):
             return None
         return CachedMap(radio_map, float(saved))
+
+
+# --------------------------------------------------------------------------- the source
+
+
+class MapSource:
+    """The daemon's radio map as a source: the start-up load (falling back on the cache),
+    reloads off the loop (SIGHUP, timed retries), the state the status shows, and the answer
+    to a synchronous reload (``reload.json``).
+
+    The daemon swaps a loaded map into the core itself (:meth:`loaded` says whether there
+    is one to swap, :meth:`swapped` records it); counters are the daemon's.
+    """
+
+    def __init__(
+        self,
+        state_dir: Path,
+        *,
+        clock: Callable[[], float],
+        wall_clock: Callable[[], float],
+        load: Callable[[Config], RadioMap] | None = None,
+    ) -> None:
+        self.cache = MapCache(state_dir, wall_clock)
+        self._load = load or self.cache.fetch  # the source, keeping the cache (injectable)
+        self._loader = MapLoader(self._load)
+        self._state_dir = state_dir
+        self._clock = clock
+        self._wall = wall_clock
+        self.state = "ok"  # ok | reload_failed | cached
+        self.map_hash = ""
+        self.size = (0, 0)  # landmarks, APs of the map in use
+        self.cached_wall_s: float | None = None  # on the cached map, saved then
+        self._retry_at: float | None = None
+        self.load_wanted = False  # a (re)load to start as soon as none is under way
+        self._for_reload = False  # the wanted load is a SIGHUP's: it answers reload.json
+        self._nonce: tuple[str | None] | None = None  # the running load's request
+
+    def first(self, cfg: Config) -> RadioMap:
+        """The start-up map: from its source, else (MongoDB unreachable) the cached last good
+        one, switched from when the source answers (retried every ``map.reload_retry_s``).
+        Other errors, and no cache, raise: there is nothing to localise against."""
+        try:
+            radio_map = self._load(cfg)
+        except MapStoreError as err:
+            cached = self.cache.load(cfg)
+            if cached is None:
+                raise
+            log.error(
+                "map source %s unreachable (%s): starting from the map cached %.0f s ago; "
+                "switching when it answers (retry every %g s)",
+                map_source(cfg),
+                err,
+                max(0.0, self._wall() - cached.saved_wall_s),
+                cfg.map.reload_retry_s,
+            )
+            self.state = "cached"
+            self.cached_wall_s = cached.saved_wall_s
+            self._retry_at = self._clock() + cfg.map.reload_retry_s
+            radio_map = cached.radio_map
+        self.map_hash = radio_map.content_hash()
+        self.size = (radio_map.n_landmarks, radio_map.n_aps)
+        return radio_map
+
+    def request_reload(self) -> None:
+        """A SIGHUP: load again (after any load under way), answering ``reload.json``."""
+        self._retry_at = None
+        self.load_wanted = True
+        self._for_reload = True
+
+    def take(self, now: float) -> MapResult | None:
+        """The loop's tick: a due retry becomes a wanted load; the finished load's result."""
+        if self._retry_at is not None and now >= self._retry_at:
+            self._retry_at = None
+            self.load_wanted = True
+        return self._loader.take()
+
+    def start_wanted(self, cfg: Config) -> None:
+        """Start the wanted load unless one runs (asked again at the next tick). A reload's
+        load reads ``reload-request`` as it starts."""
+        if self.load_wanted and self._loader.request(cfg):
+            self.load_wanted = False
+            if self._for_reload:
+                self._for_reload = False
+                self._nonce = (read_reload_nonce(self._state_dir),)
+
+    def failed(self, cfg: Config, err: Exception | None) -> None:
+        """A load failed: the map in use stays; retried after ``map.reload_retry_s``."""
+        self._retry_at = self._clock() + cfg.map.reload_retry_s
+        if self.state == "cached":  # said at the start; still on the cached map
+            return
+        if self.state == "ok":
+            log.error(
+                "map reload from %s failed (keeping the current map, retrying every %g s): %s",
+                map_source(cfg),
+                cfg.map.reload_retry_s,
+                err,
+            )
+        self.state = "reload_failed"
+
+    def loaded(self, cfg: Config, radio_map: RadioMap) -> str | None:
+        """A load worked: the source is ``ok`` again. Returns the map's hash when its content
+        differs from the map in use (to be swapped in), else None."""
+        if self.state == "cached":
+            log.warning("map source %s answers: switching from the cached map", map_source(cfg))
+            self.cached_wall_s = None
+        elif self.state != "ok":
+            log.warning("map reload works again")
+        self.state = "ok"
+        new_hash = radio_map.content_hash()
+        if new_hash == self.map_hash:
+            log.info("map unchanged (hash %s)", new_hash)
+            return None
+        return new_hash
+
+    def swapped(self, new_hash: str, size: tuple[int, int]) -> None:
+        """The map of ``new_hash`` (landmarks, APs) is in use now."""
+        self.map_hash = new_hash
+        self.size = size
+
+    def answer(self, ok: bool, detail: str) -> None:
+        """The load just handled was a reload's: write its ``reload.json``."""
+        if self._nonce is not None:
+            (nonce,) = self._nonce
+            self._nonce = None
+            write_reload_result(self._state_dir, nonce, ok, detail, self._wall(), os.getpid())
+
+    def status(self) -> dict[str, Any]:
+        """The map fields of the status message."""
+        cache = None
+        if self.cached_wall_s is not None:
+            age_s = round(max(0.0, self._wall() - self.cached_wall_s), 1)
+            cache = {"saved": self.cached_wall_s, "age_s": age_s}
+        return {
+            "map_hash": self.map_hash,
+            "map_landmarks": self.size[0],
+            "map_aps": self.size[1],
+            "map_cache": cache,
+        }

@@ -20,9 +20,11 @@ from bench.livesim import Mosquitto, PtyDsk, free_port, mosquitto_path, simulate
 from haskond.config import parse_config
 from haskond.core import Localizer
 from haskond.daemon import Daemon
+from haskond.errors import MapStoreError
 from haskond.events import DskBytes, IwText
 from haskond.health import DaemonStats
 from haskond.inputs import ScanThread
+from haskond.mapsource import MAP_CACHE_FILE, MapCache, MapSource
 from haskond.messages import Health, SavedPose
 from haskond.odometry import DEFAULT_GEOMETRY
 from haskond.pose import Pose
@@ -317,3 +319,63 @@ def test_a_pose_json_cannot_hold_is_dropped_and_counted_not_a_crash() -> None:
     pub.publish_pose(Pose(1.0, 1.0, 0.0), 2.0, 0, "filter", health)  # waits for the broker
     pub.publish_pose(Pose(2.0, 1.0, 0.0), 3.0, 0, "filter", health)
     assert stats.offline_replaced == 1 and stats.unpublishable_poses == 1
+
+
+# --------------------------------------------------------------------------- map source
+
+
+def test_map_cache_serves_only_its_own_source_and_survives_garbage(tmp_path: Path) -> None:
+    def cfg_for(db: str) -> object:
+        return parse_config(f'[map]\nmongo_uri = "mongodb://u:secret@h:1"\nmongo_db = "{db}"\n')
+
+    cache = MapCache(tmp_path, lambda: 1000.0)
+    world = world_map()
+    cache.save(cfg_for("rfkon"), world)  # type: ignore[arg-type]
+    assert "secret" not in (tmp_path / MAP_CACHE_FILE).read_text()
+    got = cache.load(cfg_for("rfkon"))  # type: ignore[arg-type]
+    assert got is not None and got.saved_wall_s == 1000.0
+    assert got.radio_map.content_hash() == world.content_hash()
+    assert cache.load(cfg_for("other")) is None  # type: ignore[arg-type]
+    (tmp_path / MAP_CACHE_FILE).write_text("[" * 50_000)
+    assert cache.load(cfg_for("rfkon")) is None  # type: ignore[arg-type]
+
+
+def test_map_source_retries_on_the_cached_map_and_answers_each_reload(tmp_path: Path) -> None:
+    """MongoDB down at start: the cached map, retries at map.reload_retry_s; a reload reads
+    its nonce when its load starts and answers when it ends."""
+    now = [0.0]
+    results: list[object] = []
+
+    def load(cfg: object) -> RadioMap:
+        item = results.pop(0)
+        if isinstance(item, Exception):
+            raise item
+        return item  # type: ignore[return-value]
+
+    cfg = parse_config(
+        f'[map]\nmongo_uri = "mongodb://h:1"\nreload_retry_s = 5\n[state]\ndir = "{tmp_path}"\n'
+    )
+    world = world_map()
+    MapCache(tmp_path, lambda: 900.0).save(cfg, world)
+    src = MapSource(tmp_path, clock=lambda: now[0], wall_clock=lambda: 1000.0, load=load)
+    results.append(MapStoreError("MongoDB unreachable"))
+    assert src.first(cfg).content_hash() == world.content_hash()
+    assert src.state == "cached" and src.status()["map_cache"] == {"saved": 900.0, "age_s": 100.0}
+    assert src.take(4.9) is None and not src.load_wanted
+    src.take(5.0)
+    assert src.load_wanted  # the retry is due
+    results.append(MapStoreError("still down"))
+    src.start_wanted(cfg)
+    failed = wait_for(lambda: src.take(5.0), "the failed retry")
+    src.failed(cfg, failed.error)
+    assert src.state == "cached"  # not 'reload_failed': still on the cache
+    (tmp_path / "reload-request").write_text('{"nonce": "00ff"}')
+    src.request_reload()
+    results.append(world_map(seed=1))
+    src.start_wanted(cfg)
+    (tmp_path / "reload-request").write_text('{"nonce": "1111"}')  # after the start: not its
+    loaded = wait_for(lambda: src.take(6.0), "the reload")
+    assert src.loaded(cfg, loaded.radio_map) is not None and src.state == "ok"
+    src.answer(True, "swapped")
+    answer = json.loads((tmp_path / "reload.json").read_text())
+    assert answer["nonce"] == "00ff" and answer["ok"] is True and src.status()["map_cache"] is None
