@@ -94,7 +94,7 @@ def _level_name(args: argparse.Namespace) -> str | None:
 def run(args: argparse.Namespace) -> int:
     import os
 
-    from haskond.errors import HaskondError
+    from haskond.errors import ConfigError, HaskondError
     from haskond.service import Notifier, setup_logging
 
     overrides = _run_overrides(args)
@@ -118,4 +118,5 @@ def run(args: argparse.Namespace) -> int:
     except (HaskondError, OSError) as err:
         logging.getLogger("haskond").error("start-up failed: %s", err)
         print(f"haskond run: error: {err}", file=sys.stderr)
-        return 1
+        # 2: the configuration is wrong (the unit does not restart for it); 1: anything else
+        return 2 if isinstance(err, ConfigError) else 1

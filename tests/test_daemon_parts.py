@@ -17,15 +17,10 @@ from realparts_mqtt import Subscriber, wait_for
 
 from bench.livesim import Mosquitto, PtyDsk, free_port, mosquitto_path, simulate_laps, world_map
 from haskond.config import parse_config
-from haskond.daemon import (
-    Daemon,
-    RotatingRecorder,
-    _MapLoader,
-    read_saved,
-    write_atomic,
-)
+from haskond.daemon import Daemon
 from haskond.errors import MapStoreError
 from haskond.events import DskBytes, IwText, Truth
+from haskond.mapsource import MapLoader
 from haskond.messages import (
     MessageError,
     SavedPose,
@@ -36,8 +31,10 @@ from haskond.messages import (
     restart_belief,
 )
 from haskond.odometry import DEFAULT_GEOMETRY
+from haskond.recorder import RotatingRecorder
 from haskond.service import Notifier
 from haskond.sessionlog import read_session
+from haskond.statestore import read_saved, write_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 BOUNDS = (0.0, 0.0, 10.0, 10.0)
@@ -68,11 +65,22 @@ def test_initial_pose_valid_and_default_cov() -> None:
         (b'{"x": 1, "y": 1, "theta": 0, "cov": [1, 0, 0]}', "list of 9 numbers"),
         (b'{"x": 1, "y": 1, "theta": 0, "cov": [1,2,0, 0,1,0, 0,0,1]}', "not symmetric"),
         (b'{"x": 1, "y": 1, "theta": 0, "cov": [1,0,0, 0,-1,0, 0,0,1]}', "positive definite"),
-        (b"\xff\xfe", "not JSON"),
+        (b"\xff\xfe", "not UTF-8"),
         (b"{" * 70000, "too large"),
+        (b'{"x": 1' + b"0" * 400 + b', "y": 1, "theta": 0}', "integer of 401 digits"),
+        (b"[" * 4000, "nested too deeply"),
+        (b'{"x": 1, "y": 1, "theta": 0, "cov": [1e300,0,0, 0,1e300,0, 0,0,1e300]}', "extent"),
+        (b'{"x": 1, "y": 1, "theta": 0, "cov": [101,0,0, 0,1,0, 0,0,1]}', "at most 100 m"),
+        (b'{"x": 1, "y": 1, "theta": 0, "cov": [1,0,0, 0,1,0, 0,0,10]}', "9.87 rad"),
+        (
+            b'{"x": 1, "y": 1, "theta": 0, "cov": [1,0,0, 0,1,0, 0,0,1' + b"0" * 400 + b"]}",
+            "finite",
+        ),
+        ('{"x": 1, "y": 1, "theta": 0, "n": "\ud800"}', "lone surrogate"),
+        (b'{"x": 1, "y": 1, "theta": 0, "n": "\xed\xa0\x80"}', "not UTF-8"),
     ],
 )
-def test_initial_pose_rejected(payload: bytes, needle: str) -> None:
+def test_initial_pose_rejected(payload: bytes | str, needle: str) -> None:
     with pytest.raises(MessageError, match=needle):
         parse_initial_pose(payload, BOUNDS)
 
@@ -147,7 +155,7 @@ def test_map_loader_runs_one_load_at_a_time_off_the_caller() -> None:
             raise MapStoreError("cannot reach MongoDB")
         return world
 
-    loader = _MapLoader(load)  # type: ignore[arg-type]
+    loader = MapLoader(load)  # type: ignore[arg-type]
     assert loader.request("up")  # type: ignore[arg-type]
     assert not loader.request("again") and loader.busy  # type: ignore[arg-type]
     assert loader.take() is None  # still loading: the caller goes on
@@ -284,7 +292,8 @@ def test_broker_down_at_start_and_initial_pose_over_mqtt(tmp_path: Path) -> None
     state = read_saved(tmp_path / "state" / "pose.json")
     assert state is not None and state.robot == "inproc"
     assert math.hypot(state.x - 7.0, state.y - 8.0) < 3.0
-    assert os.listdir(tmp_path / "state") == ["pose.json"]
+    # no temp file left; the applied initial pose remembered (a retained copy is not re-run)
+    assert sorted(os.listdir(tmp_path / "state")) == ["initialpose.json", "pose.json"]
 
 
 # --------------------------------------------------------------------------- the command
