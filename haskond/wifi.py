@@ -229,6 +229,7 @@ class ParseStats:
     no_freq: int = 0  # records without a top-level freq: line (freq_mhz = 0.0)
     bad_values: int = 0  # known fields whose value did not parse (field left None)
     orphan_lines: int = 0  # known field lines before any header
+    forged: int = 0  # "BSS" lines inside a WPS string that cannot be iw's (not headers)
 
 
 @dataclass(frozen=True, slots=True)
@@ -406,12 +407,80 @@ def _find_all(text: str, word: str, lo: int, hi: int) -> Iterator[int]:
         i = text.find(word, i + 1, hi)
 
 
-def _headers(text: str) -> list[Header]:
-    """Record headers in text order.
+# iw prints five WPS attributes with printf("%.*s"): the AP's bytes as they are, newlines
+# included (scan.c, print_wifi_wps), so an AP can write lines, a whole "BSS ..." record
+# included, into the scan text. One attribute holds at most 251 bytes (a vendor element
+# carries 255; 4 are its OUI and type), so such a line can only start within the 251
+# bytes after a label: the string's reach. Escaped bytes (\xNN, 4 characters) and CRLF
+# line ends make a reach longer in characters, never past 4 per byte.
+_WPS_STRING = re.compile(r" \* (?:Device name|Manufacturer|Model|Model Number|Serial Number): ")
+_WPS_STRING_MAX_BYTES = 251
+_PLAIN_WINDOW = 300  # > 251 plain bytes + the longest label (18)
+_WIDE_WINDOW = 4 * _WPS_STRING_MAX_BYTES + 20
+
+
+def _reach_end(text: str, start: int) -> int:
+    """End of the text 251 bytes of a WPS string can cover from ``start``."""
+    seg = text[start : start + _WPS_STRING_MAX_BYTES]
+    if seg.isascii() and "\\" not in seg and "\r" not in seg:
+        return start + len(seg)
+    budget = _WPS_STRING_MAX_BYTES
+    i, n = start, len(text)
+    while i < n and budget > 0:
+        if text[i] == "\\" and _ESCAPE.match(text, i):  # one byte, escaped by iw or the scanner
+            i += 4
+        elif text.startswith("\r\n", i):  # a newline written as CRLF
+            i += 2
+        else:
+            budget -= len(text[i].encode("utf-8", "surrogatepass"))
+            i += 1
+            continue
+        budget -= 1
+    return i
+
+
+def _in_wps_string(text: str, pos: int) -> bool:
+    """True when ``pos`` lies inside a WPS string's reach (the text there may be the AP's).
+
+    Only a label at most 300 characters back can reach ``pos`` when those characters are
+    plain ASCII (they alone are 251 bytes and more); else the window is 1,024 back.
+    """
+    lo = pos - _PLAIN_WINDOW
+    seg = text[max(lo, 0) : pos]
+    if not (seg.isascii() and "\\" not in seg and "\r" not in seg):
+        lo = pos - _WIDE_WINDOW
+    m = _WPS_STRING.search(text, max(lo, 0), pos)
+    while m is not None:
+        if pos < _reach_end(text, m.end()):
+            return True
+        m = _WPS_STRING.search(text, m.end(), pos)
+    return False
+
+
+def _forged(text: str, head: Header, hi: int) -> bool:
+    """True when a header inside a WPS string's reach cannot be iw's own.
+
+    iw prints a ``last seen:`` line for every record, and only there (no element printer
+    does); a record whose header lies inside a reach is iw's only if one of its
+    ``last seen:`` lines starts outside every reach, before the next candidate header at
+    ``hi``. A forged record's lines are all the AP's text, within the reach.
+    """
+    eol = head[1]
+    for i in _find_all(text, "last seen:", eol, hi):
+        ls = text.rfind("\n", 0, i) + 1
+        if ls > eol and not text[ls:i].strip(" \t") and not _in_wps_string(text, ls):
+            return False
+    return True
+
+
+def _headers(text: str) -> tuple[list[Header], int]:
+    """Record headers in text order, and how many look-alikes inside WPS strings were
+    dropped.
 
     iw starts them in column 0; only when there is none there (a capture pasted with
     indentation) are indented ``BSS`` lines considered. ``iw link`` headers ("Connected
-    to ...") are looked for before the first ``BSS`` header.
+    to ...") are looked for before the first ``BSS`` header. A header that starts inside
+    a WPS string's reach is dropped when :func:`_forged` says it cannot be iw's.
     """
     found: list[Header] = []
     if text.startswith("BSS"):
@@ -428,16 +497,27 @@ def _headers(text: str) -> list[Header]:
             _header_at(text, i, True, links)
     if links:
         found = sorted(links + found)
-    return found
+    if len(found) < 2 or "WPS:" not in text:  # iw prints the labels only inside a WPS element
+        return found, 0
+    kept = found[:1]
+    for n in range(1, len(found)):
+        head = found[n]
+        hi = found[n + 1][0] if n + 1 < len(found) else len(text)
+        if not _in_wps_string(text, head[0]) or not _forged(text, head, hi):
+            kept.append(head)
+    return kept, len(found) - len(kept)
 
 
 def _top_level(text: str, key: str, lo: int, hi: int, base: int) -> Iterator[str]:
-    """Values of ``key`` (e.g. ``"MESH ID:"``) on lines of [lo, hi) indented <= ``base``."""
+    """Values of ``key`` (e.g. ``"MESH ID:"``) on lines of [lo, hi) indented <= ``base``,
+    lines that start inside a WPS string's reach left out."""
     n = len(key)
     for i in _find_all(text, key, lo, hi):
         ls = text.rfind("\n", 0, i) + 1
         indent = text[ls:i]
         if ls > lo and not indent.strip(" \t") and (not indent or _width(indent) <= base):
+            if _in_wps_string(text, ls):
+                continue
             eol = text.find("\n", i, hi)
             yield text[i + n : hi if eol == -1 else eol]
 
@@ -740,7 +820,7 @@ def parse_scan_stats(
         text = bytes(text).decode("utf-8", "backslashreplace")
     stats = ParseStats()
     out: list[BSS] = []
-    heads = _headers(text)
+    heads, stats.forged = _headers(text)
     preamble = text[: heads[0][0]] if heads else text
     if preamble:
         stats.orphan_lines = len(_ORPHAN.findall(preamble))

@@ -322,6 +322,100 @@ def test_parse_never_raises_on_damaged_captures(
     assert all(isinstance(b, BSS) for b in bss) and stats.records == len(bss)
 
 
+# --------------------------------------------------------------------------- WPS strings
+
+# iw prints these WPS attributes with printf("%.*s"): the AP's own bytes, unescaped.
+WPS_STRING = re.compile(
+    r"( \* (?:Device name|Manufacturer|Model|Model Number|Serial Number): )(.*)"
+)
+WITH_WPS = [p for p in REAL if WPS_STRING.search(p.read_text(encoding="utf-8"))]
+FORGED = "var_booyaa_wps_forged_device_name.txt"
+
+
+def test_forged_bss_in_a_wps_device_name_is_not_a_record() -> None:
+    # booyaa's first Device name edited to a 97-byte fake record at -20 dBm: the parser
+    # before the WPS rule returned it as a 7th AP, between the first two.
+    text = read(FORGED)
+    fake = text.split("Device name: ", 1)[1].split("\t\t * Config methods", 1)[0]
+    assert len(fake.encode()) == 97 + 1 and "\nBSS 02:00:00:00:00:01(on wlp2s0)\n" in fake
+    bss, stats = parse_scan_stats(text)
+    assert bss == parse_scan(read("booyaa_iw_dev_scan_01.txt"))
+    assert "02:00:00:00:00:01" not in {b.bssid for b in bss}
+    assert (stats.blocks, stats.records, stats.forged) == (6, 6, 1)
+
+
+@pytest.mark.parametrize("capture", CAPTURES, ids=lambda p: p.stem)
+def test_no_header_of_a_capture_is_taken_for_a_forged_one(capture: Path) -> None:
+    # the goldens pin every record of every capture; this says the WPS rule dropped none
+    _, stats = parse_scan_stats(capture.read_bytes().decode("utf-8"))
+    assert stats.forged == (1 if capture.name == FORGED else 0)
+
+
+def test_the_real_captures_have_wps_strings_before_a_header() -> None:
+    # the injection property below is only worth something on captures where a real
+    # header follows a WPS string closely (81 to 160 bytes after a Device name)
+    assert {p.name for p in WITH_WPS} >= {
+        "booyaa_iw_dev_scan_01.txt",
+        "connectbox_iw_dev_scan_0.txt",
+        "connectbox_iw_dev_scan_3.txt",
+        "ruwi_iw_two_different_networks.txt",
+    }
+
+
+_MAC_TEXT = st.lists(st.sampled_from("0123456789abcdef"), min_size=12, max_size=12).map(
+    lambda h: ":".join("".join(h[i : i + 2]) for i in range(0, 12, 2))
+)
+_FAKE_LINE = st.one_of(
+    _MAC_TEXT.map(lambda m: f"BSS {m}(on wlan0)"),
+    _MAC_TEXT.map(lambda m: f"BSS {m} -- associated"),
+    st.sampled_from(
+        [
+            "\tTSF: 0 usec (0d, 00:00:00)",
+            "\tfreq: 2412",
+            "\tbeacon interval: 100 TUs",
+            "\tcapability: ESS (0x0001)",
+            "\tsignal: -20.00 dBm",
+            "\tlast seen: 0 ms ago",
+            "\tlast seen: 12.345s [boottime]",
+            "\tInformation elements from Probe Response frame:",
+            "\tSSID: evil",
+            "\tMESH ID: evil",
+            "\tWPS:\t * Version: 1.0",
+            "\t\t * Config methods: PBC",
+            "\t\t * RF Bands: 0x1",
+            "\t\t * Unknown TLV (0x1049, 6 bytes): 00 37 2a 00 01 20",
+            "",
+        ]
+    ),
+    st.text(st.characters(blacklist_characters="\x00\n"), max_size=20),
+)
+# one WPS attribute holds at most 247 bytes (WPS data <= 251, minus its 4-byte header);
+# printf stops at a NUL, so iw never prints one
+_WPS_VALUE = st.one_of(
+    st.text(st.characters(blacklist_characters="\x00"), max_size=80),
+    st.lists(_FAKE_LINE, max_size=12).map("\n".join),
+).filter(lambda v: len(v.encode("utf-8", "surrogatepass")) <= 247)
+
+
+@settings(max_examples=300)
+@given(st.sampled_from(WITH_WPS), st.integers(0, 10**6), _WPS_VALUE)
+def test_text_in_a_wps_string_never_adds_or_changes_a_bss(
+    capture: Path, which: int, value: str
+) -> None:
+    text = capture.read_bytes().decode("utf-8")
+    fields = list(WPS_STRING.finditer(text))
+    m = fields[which % len(fields)]
+    hostile = text[: m.start(2)] + value + text[m.end(2) :]
+    want = parse_scan(text)
+    got = parse_scan(hostile)
+    # every record is one of the capture's own, in order: nothing added, nothing altered
+    it = iter(want)
+    assert all(any(g == w for w in it) for g in got), (value, got)
+    if not WPS_STRING.search(value) and "\\" not in value and "\r" not in value:
+        # a value that opens no second reach and is no longer than it looks drops nothing
+        assert got == want
+
+
 # --------------------------------------------------------------------------- raise_for_iw
 
 
