@@ -6,8 +6,9 @@ copy with a regular expression, runs pytest on the mutation's test files (``-x -
 the copy first on ``PYTHONPATH``, records ``caught`` (pytest exit 1: a test failed),
 ``NOT caught`` (exit 0), ``pattern not found`` (the regex matched nothing: the code moved;
 update the mutation) or ``error`` (any other exit: collection or usage error, timeout), and
-restores the files. The working tree is never written. The golden replay test is left out
-unless ``--golden``: the point is whether behaviour tests catch the bug. A baseline run of
+restores the files. The working tree is never written. The tests that compare with a replay
+golden exactly (``GOLDEN_TESTS``) are left out unless ``--golden``: the point is whether
+behaviour tests catch the bug. A baseline run of
 the unmutated copy comes first; if it fails, nothing is reported as caught.
 
     scripts/mutation-check [--only NAME ...] [--golden] [--exclude FILE ...] [--json]
@@ -31,7 +32,12 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-GOLDEN_TEST = "tests/test_replay.py::test_replay_matches_golden"
+# Tests that compare with a replay golden exactly: any change of the filter's numbers
+# fails them, so they say nothing about whether behaviour tests catch a slip.
+GOLDEN_TESTS = (
+    "tests/test_replay.py::test_replay_matches_golden",
+    "tests/test_replay.py::test_cli_out_dash_writes_json_lines_to_stdout",
+)
 BEHAVIOUR = "tests/test_filter_behaviour.py"
 FILTER_TESTS = ("tests/test_filter.py",)
 MEAS_TESTS = ("tests/test_measurement.py",)
@@ -193,6 +199,39 @@ MUTATIONS = (
         "the recovery trigger learns an outlying gap at full weight (a lost spell becomes normal)",
         (*RECOVERY_TESTS, *FILTER_TESTS),
     ),
+    # --- small ---
+    Mutation(
+        "dsk-overlong-line-gt",
+        "haskond/dsk.py",
+        r"if len\(line\) - i >= MAX_LINE_BYTES:",
+        "if len(line) - i > MAX_LINE_BYTES:",
+        "a whole line's overlong check >= -> > (a 129-byte sentence read as malformed)",
+        ("tests/test_dsk.py",),
+    ),
+    Mutation(
+        "dsk-overlong-partial-gt",
+        "haskond/dsk.py",
+        r"if len\(rest\) - i >= MAX_LINE_BYTES:",
+        "if len(rest) - i > MAX_LINE_BYTES:",
+        "a partial line's overlong check >= -> > (128 bytes held back, over the bound)",
+        ("tests/test_dsk.py",),
+    ),
+    Mutation(
+        "iw-stale-age-ge",
+        "haskond/wifi.py",
+        r"b\.last_seen_ms > max_age_ms",
+        "b.last_seen_ms >= max_age_ms",
+        "the iw stale-reading boundary > -> >= (an age equal to the limit dropped)",
+        ("tests/test_wifi.py", "tests/test_scanner.py"),
+    ),
+    Mutation(
+        "iw-wps-reach-ignored",
+        "haskond/wifi.py",
+        r"if not _in_wps_string\(text, head\[0\]\) or not _forged\(text, head, hi\):",
+        "if True:",
+        "a BSS line inside an unescaped WPS string taken as a header (a forged AP)",
+        ("tests/test_wifi.py",),
+    ),
 )
 
 
@@ -241,7 +280,8 @@ def run_pytest(
     if stop_first:
         cmd.insert(3, "-x")
     if not golden:
-        cmd += ["--deselect", GOLDEN_TEST]
+        for node in GOLDEN_TESTS:
+            cmd += ["--deselect", node]
     env = {**os.environ, "PYTHONPATH": str(copy), "PYTHONDONTWRITEBYTECODE": "1"}
     try:
         p = subprocess.run(
@@ -326,7 +366,7 @@ def check(
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="mutation-check", description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", metavar="NAME", help="run only these mutations")
-    ap.add_argument("--golden", action="store_true", help="also run the golden replay test")
+    ap.add_argument("--golden", action="store_true", help="also run the golden replay tests")
     ap.add_argument(
         "--exclude", nargs="+", default=[], metavar="FILE", help="leave these test files out"
     )

@@ -143,8 +143,13 @@ def test_filter_step_runs_end_to_end() -> None:
     assert set(result) == {"300", "1000"}
     for r in result.values():
         assert r["step_us"] > 0 and r["baseline_step_us"] > 0
-        assert r["peak_bytes"] >= 0 and isinstance(r["growth_bytes"], int)
-        assert r["filter_array_bytes"] > 0
+        # a step allocates temporaries (a forced resampling's indices at least), and the
+        # ratio is the documented quotient of the two figures
+        assert r["peak_bytes"] > 0 and isinstance(r["growth_bytes"], int)
+        assert r["peak_ratio"] == pytest.approx(r["peak_bytes"] / r["filter_array_bytes"])
+        assert r["memory_steps"] == 30
+    # the filter's own arrays grow with the particle count
+    assert result["1000"]["filter_array_bytes"] > result["300"]["filter_array_bytes"] > 0
 
 
 def test_walk_accuracy_runs_end_to_end(capsys: pytest.CaptureFixture[str]) -> None:

@@ -147,6 +147,29 @@ def test_partial_line_is_bounded() -> None:
     assert parser.stats.overlong == 1  # one overlong line, however many chunks it spanned
 
 
+@pytest.mark.parametrize("bytewise", [False, True], ids=["whole", "byte-by-byte"])
+@pytest.mark.parametrize(("size", "counter"), [(128, "malformed"), (129, "overlong")])
+def test_a_129_byte_sentence_is_overlong_and_a_128_byte_one_is_read(
+    size: int, counter: str, bytewise: bool
+) -> None:
+    # "$" + body + "*HH" + "\r\n" = len(body) + 6 bytes; an ENC with a right checksum and
+    # a fifth field: malformed when read, so the two counters tell the limit apart
+    sentence = _sentence(b"ENC,1,2,3,4," + b"9" * (size - 6 - 12))
+    assert len(sentence) == size
+    frame = EncoderFrame(1, 2, 3, 4)
+    data = sentence + encode_frame(frame)
+    parser = FrameParser()
+    out: list[EncoderFrame] = []
+    for chunk in [data[k : k + 1] for k in range(len(data))] if bytewise else [data]:
+        out += parser.feed(chunk)
+        assert parser.buffered < MAX_LINE_BYTES  # the documented bound on what is kept
+    assert out == [frame]
+    stats = parser.stats.as_dict()
+    errors = ("malformed", "overlong", "bad_checksum", "unknown_sentence", "noise_lines")
+    assert {k: stats[k] for k in errors} == {k: int(k == counter) for k in errors}
+    assert stats["bytes_dropped"] == size
+
+
 def test_overlong_tail_never_becomes_a_frame() -> None:
     # A frame's tail after an overlong line start must not parse (it has no "$").
     frame = encode_frame(EncoderFrame(1, 2, 3, 4))

@@ -95,3 +95,26 @@ def test_every_mutation_still_applies_to_the_tree(m: object) -> None:
     }
     assert sum(hits.values()) > 0, f"{m.name}: its regex matches nothing under {m.glob}"
     assert m.tests and all((ROOT / t.split("::")[0]).is_file() for t in m.tests), m.tests
+
+
+def test_the_golden_tests_are_set_aside_unless_asked(tmp_path: Path) -> None:
+    # a tree whose only failing tests are the golden ones, under their real ids
+    (tmp_path / "tests").mkdir()
+    names = {node.split("::")[1] for node in mc.GOLDEN_TESTS}
+    body = "".join(f"def {name}():\n    assert False\n\n\n" for name in sorted(names))
+    (tmp_path / "tests" / "test_replay.py").write_text(
+        body + "def test_other():\n    assert True\n", encoding="utf-8"
+    )
+    tests = ("tests/test_replay.py",)
+    rc, out = mc.run_pytest(sys.executable, tmp_path, tests, False, 120.0, stop_first=False)
+    assert rc == 0, out
+    rc, out = mc.run_pytest(sys.executable, tmp_path, tests, True, 120.0, stop_first=False)
+    assert rc == 1 and sorted(mc.failures(out)) == sorted(mc.GOLDEN_TESTS)
+
+
+def test_the_golden_tests_exist() -> None:
+    # a renamed golden test would silently come back into every mutation run
+    assert len(mc.GOLDEN_TESTS) == 2
+    for node in mc.GOLDEN_TESTS:
+        path, name = node.split("::")
+        assert f"def {name}(" in (ROOT / path).read_text(encoding="utf-8"), node

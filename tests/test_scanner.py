@@ -281,6 +281,14 @@ def test_max_age_filter(fake_iw: FakeIw) -> None:
     assert scan.n_stale == 3 and s.stats.stale == 3
 
 
+def test_max_age_equal_to_a_records_age_keeps_it(fake_iw: FakeIw) -> None:
+    fake_iw.program(trigger=[SIX])
+    s = scanner(max_age_ms=5948)  # booyaa's third-freshest record is 5948 ms old
+    scan = s.scan()
+    assert sorted(b.last_seen_ms or 0 for b in scan.bss) == [3725, 5939, 5948]
+    assert scan.n_stale == 3 and s.stats.stale == 3
+
+
 def test_allow_lists(fake_iw: FakeIw) -> None:
     fake_iw.program(trigger=[SIX])
     s = scanner(allow_bssids=["22:33:44:55:66:77".upper()], allow_ssids=["foo"])

@@ -422,10 +422,15 @@ def test_bt_end_to_end_and_tls_and_token(
         agent.stop()
         agent.outbox.close()
         assert agent.stats.acked == 1 and agent.stats.rejected == 0
+        # the KONSENS that acked speaks TLS with this certificate (a plain one fails here)
+        with (
+            socket.create_connection(("127.0.0.1", k.port), timeout=10) as raw,
+            client_context(cert).wrap_socket(raw, server_hostname="localhost") as tls,
+        ):
+            assert tls.version() in ("TLSv1.2", "TLSv1.3")
     with mongo_server.client() as c:
         (doc,) = list(c[mongo_db][BT].find())
     assert doc["readings"] == [{"mac": "aa:bb:cc:dd:ee:0a", "rss": -77.0}] and "token" not in doc
-    assert client_context(cert) is not None
 
 
 def test_rejected_messages_are_dropped_and_counted(

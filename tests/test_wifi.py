@@ -474,6 +474,12 @@ def test_to_scan_filters_by_age_and_allow_lists() -> None:
     assert to_scan(bsss, 0.0).bss == tuple(bsss)
 
 
+def test_an_age_equal_to_the_limit_is_kept() -> None:
+    bsss = [_bss(1, "at", -40.0, 1000), _bss(2, "over", -50.0, 1001)]
+    scan = to_scan(bsss, 0.0, max_age_ms=1000)
+    assert [b.ssid for b in scan.bss] == ["at"] and scan.n_stale == 1
+
+
 def test_rss_skips_missing_signals_and_keeps_strongest_duplicate() -> None:
     scan = Scan(
         1.0, None, "wlan0", (_bss(1, "a", -70.0, 1), _bss(1, "a", -60.0, 2), _bss(2, "b", None, 1))
