@@ -134,3 +134,63 @@ def test_scans_at_one_place_widen_the_reported_spread_up_to_the_cap() -> None:
         cov = est.estimate(b, w, 4000.0, 0.0, still).cov
         np.testing.assert_allclose(cov[:2, :2], factor * plain[:2, :2], rtol=1e-6)
         assert cov[2, 2] == pytest.approx(plain[2, 2])
+
+
+def corridor(var_long_m2: float, var_across_m2: float, angle_rad: float, copies: int = 50):
+    """Four points (u, v) = (+-sqrt(L), +-sqrt(S)) about (10, 10), rotated by ``angle_rad``,
+    each ``copies`` times, equal weights: along the corridor variance L exactly, across S,
+    no correlation in (u, v)."""
+    su, sv = math.sqrt(var_long_m2), math.sqrt(var_across_m2)
+    uv = np.array([(su, sv), (su, -sv), (-su, sv), (-su, -sv)] * copies)
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    n = uv.shape[0]
+    b = np.zeros((6, n), np.float32)
+    b[0] = 10.0 + c * uv[:, 0] - s * uv[:, 1]
+    b[1] = 10.0 + s * uv[:, 0] + c * uv[:, 1]
+    b[5] = 1.0
+    return b, np.full(n, 1.0 / n, np.float32)
+
+
+@pytest.mark.parametrize("var_long_m2", [1.0, 0.6])
+def test_a_diagonal_corridor_is_judged_by_its_largest_variance(var_long_m2: float) -> None:
+    # A promise of R = sqrt(5.99 * 0.75) = 2.12 m allows a largest variance of 0.75 m^2.
+    # Rotated 45 deg, the corridor's x and y variances are (L + S) / 2 each and their
+    # covariance (L - S) / 2: with L = 1, S = 0.01 that is 0.505 and 0.495, and the largest
+    # eigenvalue 0.505 + 0.495 = 1.0 > 0.75: not converged (the diagonal alone, 0.505,
+    # would pass). With L = 0.6 the largest is 0.6 <= 0.75: converged.
+    n = 200
+    radius = math.sqrt(CHI2_2D_95 * 0.75)
+    b, w = corridor(var_long_m2, 0.01, math.pi / 4)
+    est = Estimator(
+        BOUNDS, n, mode="mean", cluster_cell_m=1.0, spread_factor=1.0, map_var_m2=0.0,
+        converged_radius_m=radius, converged_weight=0.9, converged_support=0.9,
+        converged_heading_after_m=0.5, converged_heading_r=0.9,
+    )  # fmt: skip
+    pose = est.estimate(b, w, float(n), 0.0)
+    assert pose.cov[0, 0] == pytest.approx((var_long_m2 + 0.01) / 2, rel=1e-5)
+    assert pose.cov[0, 1] == pytest.approx((var_long_m2 - 0.01) / 2, rel=1e-5)
+    assert pose.converged is (var_long_m2 <= 0.75)
+
+
+def test_the_densest_block_search_finds_the_heavier_of_two_modes() -> None:
+    # 30 % of the weight at (2.25, 8.25), 70 % at (8.25, 2.25): transposed cells of a
+    # 0.5 m raster (columns 4 / 16, rows 16 / 4). The weighted mean (6.45, 4.05) lies
+    # 2.5 m from both, beyond the 0.75 m cluster radius, so the search starts from the
+    # densest 3 x 3 block: the 70 % mode (column 16, row 4). Read with x and y swapped,
+    # that block would be the 30 % mode's place.
+    jitter = np.array([-0.1, 0.0, 0.1])
+    heavy = [(8.25 + dx, 2.25 + dy) for dx in jitter for dy in jitter] * 7  # 63
+    light = [(2.25 + dx, 8.25 + dy) for dx in jitter for dy in jitter] * 3  # 27
+    xy = np.array(heavy + light)
+    n = xy.shape[0]
+    b = np.zeros((6, n), np.float32)
+    b[0], b[1], b[5] = xy[:, 0], xy[:, 1], 1.0
+    w = np.full(n, 1.0 / n, np.float32)
+    est = Estimator(
+        (0.0, 0.0, 10.0, 10.0), n, mode="cluster", cluster_cell_m=0.5, spread_factor=1.0,
+        map_var_m2=0.0, converged_radius_m=1.0, converged_weight=0.9, converged_support=0.9,
+        converged_heading_after_m=0.5, converged_heading_r=0.9,
+    )  # fmt: skip
+    pose = est.estimate(b, w, float(n), 0.0)
+    assert (pose.x, pose.y) == pytest.approx((8.25, 2.25), abs=1e-5)
+    assert pose.cluster_weight == pytest.approx(0.7, abs=1e-6)

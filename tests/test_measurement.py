@@ -405,3 +405,21 @@ def test_detection_rate_prior_keeps_single_scans_from_certainty() -> None:
         landmark_detection_rate(RadioMap([[0.0, 0.0]], ["0d:00:00:00:00:01"], [[-70.0]]), 2.0)
         is None
     )
+
+
+def test_far_from_every_landmark_sigma_adds_the_gp_sigma_in_quadrature() -> None:
+    # Two landmarks 1 m apart at the left end of a 30 m strip, one AP, no map std (so the
+    # AP's sigma is sigma_dbm = 4 dB). Matérn-1/2 with length 1 x spacing = 1 m: 28 m away
+    # the kriging weights are ~exp(-28), the correlation-scale variance 1 - ~1e-24 = 1,
+    # so sigma = sqrt(4^2 + 6^2 * 1) = sqrt(52) = 7.2111 dB (6 instead of 6^2: 4.69 dB).
+    pos = np.array([[0.0, 0.0], [1.0, 0.0]])
+    m = RadioMap(pos, ["0c:00:00:00:00:01"], np.array([[-50.0], [-52.0]]),
+                 bounds=(-0.5, -0.5, 30.0, 0.5))  # fmt: skip
+    o = options(use_map_std=False, gp_kernel="matern12", gp_length_factor=1.0,
+                gp_sigma_db=6.0, sigma_dbm=4.0, missing="ignore")  # fmt: skip
+    model = MeasurementModel(m, 10, o)
+    (far,) = model.raster.cell_of(np.array([29.5]), np.array([0.0]))
+    assert model.sigma_dbm[far, 0] == pytest.approx(math.sqrt(4.0**2 + 6.0**2), rel=1e-6)
+    # and at a landmark the map's own value is nearly certain: sigma close to the AP's 4 dB
+    (near,) = model.raster.cell_of(np.array([0.0]), np.array([0.0]))
+    assert 4.0 <= model.sigma_dbm[near, 0] < 5.0

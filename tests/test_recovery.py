@@ -96,3 +96,16 @@ def test_injection_moves_particles_to_the_likely_landmark_and_keeps_headings() -
     # around (10, 10) with sigma spacing / 2 = 5 m
     assert np.hypot(xy[0].mean() - 10.0, xy[1].mean() - 10.0) < 1.5
     assert np.all(state[2] == np.float32(0.25))
+
+
+def test_the_memory_of_earlier_scans_decays_with_the_distance_travelled() -> None:
+    # scan 1: the best probe 10 nat above the belief's evidence (-5 vs -15): gap 10.
+    # scan 2 adds nothing (all zero): the gap is scan 1's, kept by memory^(1 + moved /
+    # spacing): standing still 0.7 -> 7.0 nat; after 10 spacings (100 m) 0.7^11 =
+    # 0.0197733 -> 0.198 nat (without the distance term it would stay 7.0).
+    for moved_m, want in [(0.0, 10.0 * 0.7), (10 * SPACING_M, 10.0 * 0.7**11)]:
+        rec = recovery(memory=0.7)
+        rec.count(np.array([-5.0, -15.0, -15.0, -15.0], np.float32), -15.0, 0.0)
+        assert rec.gap == pytest.approx(10.0)
+        rec.count(np.zeros(4, np.float32), 0.0, moved_m)
+        assert rec.gap == pytest.approx(want, rel=1e-5)

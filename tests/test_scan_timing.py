@@ -19,11 +19,11 @@ import pytest
 from test_scanner import SIX, FakeIw, fake_iw  # noqa: F401 (the fixture, used by name)
 
 from haskond.core import Localizer, PoseRecord, ahead, between
-from haskond.dsk import FrameParser
+from haskond.dsk import EncoderFrame, FrameParser, encode_frame
 from haskond.dsksim import Command, simulate
 from haskond.errors import SessionLogError
 from haskond.events import DskBytes, Event, IwText
-from haskond.odometry import DEFAULT_GEOMETRY, DiffDrive, OdomDelta, compose
+from haskond.odometry import DEFAULT_GEOMETRY, DiffDrive, OdomDelta, RobotGeometry, compose
 from haskond.pose import Pose
 from haskond.radiomap import RadioMap
 from haskond.scanner import Scanner
@@ -373,3 +373,38 @@ def test_scanner_stamps_start_and_end(fake_iw: FakeIw) -> None:  # noqa: F811
     run = Scanner("wlan0", clock=lambda: next(ticks), sleep=lambda s: None).capture()
     assert (run.t_start_s, run.t_s) == (100.0, 103.25)
     assert run.rc == 0 and run.text.startswith("BSS")
+
+
+def test_a_scan_inside_one_increment_takes_its_share_of_it(
+    paper_map: RadioMap, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Wheels of 1 m circumference, 1000 ticks a turn: two frames 1 s apart, both wheels
+    # +1000 ticks, make one increment of exactly 1 m straight over (0, 1] s. A scan
+    # returned at 1 s whose APs were last seen 750 ms before is measured at 0.25 s: a
+    # quarter of the increment (0.25 m) is predicted, 0.75 m stay pending.
+    geo = RobotGeometry(ticks_per_rev=1000, wheel_radius_m=1.0 / (2.0 * math.pi),
+                        wheel_base_m=0.3, max_wheel_speed_mps=2.0)  # fmt: skip
+    loc = Localizer(paper_map, geo, n_particles=200, seed=3, filter_options={"model": "nearest"})
+    calls = spy_predict(loc, monkeypatch)
+    frames = encode_frame(EncoderFrame(0, 0, 0, 0)) + encode_frame(
+        EncoderFrame(1, 1000, 1000, 1000)
+    )
+    assert loc.handle(DskBytes(1.0, frames)) == []
+    assert loc.filter_time_s == 0.0 and loc.history_size == 1
+    (rec,) = loc.handle(scan(paper_map, 1.0, [750] * 5))
+    assert rec.t_meas_s == pytest.approx(0.25)
+    assert composed(calls) == pytest.approx((0.25, 0.0, 0.0), abs=1e-9)
+    assert loc.pending_motion == pytest.approx((0.75, 0.0, 0.0), abs=1e-9)
+
+
+def test_ahead_moves_the_heading_variance_into_x_and_y_with_the_right_signs() -> None:
+    # theta = 0, motion (dx, dy) = (1, 0.5): x' = x + cos(t) dx - sin(t) dy and
+    # y' = y + sin(t) dx + cos(t) dy, so dx'/dt = -sin(t) dx - cos(t) dy = -0.5 and
+    # dy'/dt = cos(t) dx - sin(t) dy = 1. With cov = diag(0.04, 0.01, 0.09), J cov J^T:
+    # xx 0.04 + 0.25 * 0.09 = 0.0625, yy 0.01 + 0.09 = 0.10, xy -0.5 * 1 * 0.09 = -0.045,
+    # x-theta -0.5 * 0.09 = -0.045, y-theta 1 * 0.09 = 0.09, theta-theta 0.09.
+    pose = Pose(2.0, 3.0, 0.0, np.diag([0.04, 0.01, 0.09]), True, 500.0, 1000, 0.9)
+    out = ahead(pose, (1.0, 0.5, 0.1), (0.0, 0.0, 10.0, 10.0))
+    assert (out.x, out.y, out.theta) == pytest.approx((3.0, 3.5, 0.1))
+    want = np.array([[0.0625, -0.045, -0.045], [-0.045, 0.10, 0.09], [-0.045, 0.09, 0.09]])
+    np.testing.assert_allclose(out.cov, want, rtol=0, atol=1e-12)
