@@ -241,7 +241,7 @@ MUTATIONS = (
         MEAS_TESTS,
     ),
     Mutation(
-        "recovery-distance-discount-dropped",
+        "recovery-distance-decay-dropped",
         "haskond/recovery.py",
         r"keep = self\.memory \*\* \(1\.0 \+ moved_m / self\.spacing_m\)",
         "keep = self.memory",

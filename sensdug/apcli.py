@@ -67,7 +67,12 @@ def add_aps_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParse
     e.add_argument(
         "--collection", default=DEFAULT_COLLECTION, metavar="NAME", help="default %(default)s"
     )
-    e.add_argument("--since", type=_unix_s, metavar="T", help="only readings with t >= T (Unix s)")
+    e.add_argument(
+        "--since",
+        type=_unix_s,
+        metavar="T",
+        help="only readings with t >= T: Unix seconds or ISO 8601 (UTC when no zone is given)",
+    )
     e.add_argument("--floor", type=int, metavar="F", help="only this floor")
     e.add_argument("--map", dest="map_id", metavar="ID", help="only this map id")
     e.add_argument(
@@ -167,7 +172,7 @@ def run_aps(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m sensdug.apcli aps estimate ...`` until ``konsens`` wires it in."""
+    """``python -m sensdug.apcli aps estimate ...``: the same as ``konsens aps estimate``."""
     p = argparse.ArgumentParser(prog="konsens", description="KONSENS AP position estimate")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
