@@ -536,8 +536,8 @@ def _block_fields(text: str, lo: int, hi: int) -> tuple[dict[str, str], int]:
     Fast path for iw's regular layout: one str.find per key of newline + the record's
     indentation + key (iw prints the record's attributes before its first element, the
     SSID), so no line of the long element sections is visited in Python. When a field
-    that layout always has (freq, signal, last seen, SSID) is not found so,
-    :func:`_walk_fields` applies the general rule to the record instead.
+    that layout always has (freq, signal, last seen, SSID) is not found so, or the SSID
+    comes after a WPS element, :func:`_walk_fields` applies the general rule instead.
     """
     m = _FIRST_INDENT.match(text, lo, hi)
     if m is None:
@@ -546,7 +546,7 @@ def _block_fields(text: str, lo: int, hi: int) -> tuple[dict[str, str], int]:
     lead = "\n" + ind
     fields: dict[str, str] = {}
     at = text.find(lead + "SSID:", lo, hi)
-    if at == -1:
+    if at == -1 or text.find("WPS:", lo, at) != -1:  # no SSID before a WPS element
         return _walk_fields(text, lo, hi)
     limit = at
     eol = text.find("\n", at + 1, hi)
@@ -579,7 +579,8 @@ def _walk_fields(text: str, lo: int, hi: int) -> tuple[dict[str, str], int]:
     start; top level = lines indented no deeper than the first non-blank line after the
     header (tabs count 8 columns); deeper lines belong to elements and are skipped; the
     first occurrence of a field wins. The body is read in growing windows and the walk
-    stops once the SSID element and the record's own attributes have been seen.
+    stops once the SSID element and the record's own attributes have been seen. A line
+    after the record's WPS element that starts inside a WPS string's reach is skipped.
     """
     fields: dict[str, str] = {}
     base = -1
@@ -587,6 +588,8 @@ def _walk_fields(text: str, lo: int, hi: int) -> tuple[dict[str, str], int]:
     keyed: tuple[str, ...] = ()  # base_indent + key: one C-level test per line
     start = lo + 1
     window = 768
+    # a line after the record's own WPS element may be the AP's text (see _in_wps_string)
+    wps_at = text.find("WPS:", lo, hi)
     while start < hi:
         stop = min(hi, start + window)
         chunk = text[start:stop]
@@ -595,9 +598,12 @@ def _walk_fields(text: str, lo: int, hi: int) -> tuple[dict[str, str], int]:
             if nl != -1:  # end the window on a line boundary
                 chunk = chunk[:nl]
                 stop = start + nl + 1
+        next_at = start
         start = stop
         window *= 4
         for line in chunk.split("\n"):
+            at = next_at
+            next_at += len(line) + 1
             if line.startswith(keyed):
                 body = line[len(base_indent) :]
             elif base_indent and line.startswith(base_indent):
@@ -621,6 +627,8 @@ def _walk_fields(text: str, lo: int, hi: int) -> tuple[dict[str, str], int]:
             elif key == "last seen" and "boottime" in value:
                 key = "boottime"
             if key not in fields:
+                if wps_at != -1 and at > wps_at and _in_wps_string(text, at):
+                    continue
                 fields[key] = value
                 if (
                     "SSID" in fields

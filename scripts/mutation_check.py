@@ -233,6 +233,14 @@ MUTATIONS = (
         ("tests/test_wifi.py",),
     ),
     Mutation(
+        "iw-wps-walk-unchecked",
+        "haskond/wifi.py",
+        r"if wps_at != -1 and at > wps_at and _in_wps_string\(text, at\):",
+        "if False:",
+        "the line walk takes a field from an AP's WPS string (a record lacking it)",
+        ("tests/test_wifi.py",),
+    ),
+    Mutation(
         "gp-variance-times-sigma",
         "haskond/measurement.py",
         r"return mean, var \* o\.gp_sigma_db\*\*2",

@@ -416,6 +416,39 @@ def test_text_in_a_wps_string_never_adds_or_changes_a_bss(
         assert got == want
 
 
+_NO_SIGNAL = (
+    "BSS 02:00:00:00:00:0a(on wlan0)\n"
+    "\tfreq: 2412\n"
+    "\tbeacon interval: 100 TUs\n"
+    "\tlast seen: 10 ms ago\n"
+    "\tInformation elements from Probe Response frame:\n"
+    "\tSSID: quiet\n"
+    "\tWPS:\t * Version: 1.0\n"
+    "\t\t * Device name: {}\n"
+    "\t\t * Config methods: PBC\n"
+    "\t\t * RF Bands: 0x1\n"
+    "\t\t * Unknown TLV (0x1049, 6 bytes): 00 37 2a 00 01 20\n"
+    "\tExtended capabilities:\n"
+    "\t\t * HT Information Exchange Supported\n"
+)
+
+
+@settings(max_examples=200)
+@given(_WPS_VALUE)
+def test_text_in_a_wps_string_never_fills_a_field_the_record_lacks(value: str) -> None:
+    # a record without a signal line is read by the general line walk, which would take
+    # the first top-level "signal:" it meets: one in the AP's WPS text must not count.
+    # (The lines after the Device name put booyaa's first header 160 bytes on, so its
+    # "last seen:" line is beyond the string's 251-byte reach; see docs/iw-scan.md.)
+    tail = read("booyaa_iw_dev_scan_01.txt")
+    want = parse_scan(_NO_SIGNAL.format("X") + tail)
+    assert want[0].signal_dbm is None and want[0].ssid == "quiet" and len(want) == 7
+    got = parse_scan(_NO_SIGNAL.format(value) + tail)
+    assert got[0] == want[0]
+    it = iter(want)
+    assert all(any(g == w for w in it) for g in got), (value, got)
+
+
 # --------------------------------------------------------------------------- raise_for_iw
 
 
