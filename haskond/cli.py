@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_listen(sub)
     _add_config(sub)
     _add_map_parser(sub)
+    from haskond import reloadctl
+
+    reloadctl.add_parser(sub)
     return p
 
 

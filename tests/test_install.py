@@ -17,6 +17,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from test_units import needs_analyze, verify
 
 ROOT = Path(__file__).resolve().parent.parent
 INSTALL = Path("scripts") / "install"
@@ -294,6 +295,8 @@ def test_missing_example_config_is_a_clear_error(tmp_path: Path, dry: bool) -> N
         (["--root", "/nonexistent/rfkon-root"], "no such directory"),
         (["--frobnicate"], "unknown argument"),
         (["--root", "EMPTY"], "it must be a root filesystem tree"),
+        (["--role", "robot"], "want haskond, sensdug or konsens"),
+        (["--role", "konsens", "--dsk-usb-id", "1a86:7523"], "is for --role haskond"),
     ],
 )
 def test_bad_arguments_are_refused(tmp_path: Path, args: list[str], message: str) -> None:
@@ -302,6 +305,122 @@ def test_bad_arguments_are_refused(tmp_path: Path, args: list[str], message: str
     args = [str(tmp_path / "empty") if a == "EMPTY" else a for a in args]
     proc = run_install(src, "--dry-run", *args)
     assert proc.returncode != 0 and message in proc.stderr, proc.stderr
+
+
+# -------------------------------------------------------------------------------- roles
+
+ROLES = ("haskond", "sensdug", "konsens")
+
+
+@pytest.mark.parametrize("role", ROLES)
+def test_dry_run_of_each_role(tmp_path: Path, role: str) -> None:
+    src, root = make_src(tmp_path), make_root(tmp_path)
+    before = snapshot(root)
+    out = ok(run_install(src, "--dry-run", "--role", role, "--root", str(root)))
+    assert snapshot(root) == before and not executed(out)
+    for step in STEPS:
+        assert step in out, step
+    would = "\n".join(ln for ln in out.splitlines() if "would run:" in ln)
+    for fragment in (
+        f"useradd --prefix {root} --system",
+        f" {role}\n",  # the user's name ends the useradd line
+        f"systemd/{role}.toml {root}/etc/rfkon/{role}.toml",
+        f"systemd/{role}.service {root}/etc/systemd/system/{role}.service",
+        f"systemctl --root={root} --quiet enable {role}.service",
+    ):
+        assert fragment in would + "\n", fragment
+    serial = ("99-rfkon-dsk.rules", "modules-load.d", "--groups dialout")
+    for fragment in serial:
+        assert (fragment in would) == (role == "haskond"), fragment
+
+
+@needs_root
+def test_install_the_three_roles_into_one_root_twice(tmp_path: Path) -> None:
+    src, root = make_src(tmp_path), make_root(tmp_path)
+    for role in ROLES:
+        ok(run_install(src, "--role", role, "--root", str(root), "--no-venv"))
+    for role in ROLES:
+        user, group = entry(root, "passwd", role), entry(root, "group", role)
+        assert int(user[2]) < 1000 and user[3] == group[2], role
+        assert user[6] == "/usr/sbin/nologin"
+        conf = root / "etc/rfkon" / f"{role}.toml"
+        st = conf.stat()
+        assert (stat.S_IMODE(st.st_mode), st.st_uid, st.st_gid) == (0o640, 0, int(group[2]))
+        assert conf.read_bytes() == (src / "systemd" / f"{role}.toml").read_bytes()
+        unit = root / "etc/systemd/system" / f"{role}.service"
+        assert unit.read_bytes() == (ROOT / "systemd" / f"{role}.service").read_bytes()
+        wants = root / "etc/systemd/system/multi-user.target.wants" / f"{role}.service"
+        assert os.readlink(wants) == f"/etc/systemd/system/{role}.service"
+    assert entry(root, "group", "dialout")[3].split(",") == ["haskond"]  # only the robot's
+    assert entry(root, "passwd", "konsens")[5] == "/nonexistent"  # it keeps no local state
+
+    first = snapshot(root)
+    for role in ROLES:
+        again = ok(run_install(src, "--role", role, "--root", str(root), "--no-venv"))
+        assert not executed(again), again
+    assert snapshot(root) == first
+
+
+@needs_analyze
+@needs_root
+def test_installed_units_pass_systemd_analyze_verify(tmp_path: Path) -> None:
+    """The unit files as the installer leaves them (each role), through the real verify."""
+    src, root = make_src(tmp_path), make_root(tmp_path)
+    for role in ROLES:
+        ok(run_install(src, "--role", role, "--root", str(root), "--no-venv", "--no-enable"))
+        unit = root / "etc/systemd/system" / f"{role}.service"
+        proc = verify(unit, tmp_path / "verify" / role)
+        report = (proc.stdout + proc.stderr).strip()
+        assert proc.returncode == 0 and not report, f"{role}: rc {proc.returncode}\n{report}"
+
+
+def systemd_dry_run(tmp_path: Path, udevd: bool) -> tuple[str, list[str]]:
+    """A dry run on this machine as if systemd were PID 1 (``RFKON_SYSTEMD_RUNDIR``), with or
+    without a running udevd (``RFKON_UDEV_CONTROL``), every changing command a tripwire."""
+    src = make_src(tmp_path)
+    trip = tmp_path / "tripwires"
+    trip.mkdir()
+    log = tmp_path / "tripped.log"
+    for cmd in ("apt-get", "useradd", "usermod", "groupadd", "systemctl", "install", "udevadm"):
+        (trip / cmd).write_text(f'#!/bin/sh\necho "{cmd} $*" >>{log}\nexit 97\n', encoding="utf-8")
+        (trip / cmd).chmod(0o755)
+    (tmp_path / "run-systemd-system").mkdir()
+    control = tmp_path / "udev-control"
+    if udevd:
+        control.write_text("", encoding="utf-8")
+    env = {
+        **os.environ,
+        "PATH": f"{trip}:{os.environ['PATH']}",
+        "RFKON_SYSTEMD_RUNDIR": str(tmp_path / "run-systemd-system"),
+        "RFKON_UDEV_CONTROL": str(control),
+    }
+    out = ok(run_install(src, "--dry-run", env=env))
+    tripped = log.read_text(encoding="utf-8").splitlines() if log.exists() else []
+    return out, tripped
+
+
+@pytest.mark.skipif(
+    Path("/etc/udev/rules.d/99-rfkon-dsk.rules").exists(),
+    reason="this machine has the rule installed: the dry run would not change it",
+)
+@pytest.mark.parametrize("udevd", [False, True], ids=["no-udevd", "udevd"])
+def test_udevadm_runs_only_when_udevd_does(tmp_path: Path, udevd: bool) -> None:
+    """Issue 13 section 7: in a container with systemd but no udevd, ``udevadm control
+    --reload`` failed and the installer exited 1. Without /run/udev/control it is skipped."""
+    out, tripped = systemd_dry_run(tmp_path, udevd)
+    assert tripped == ["systemctl --quiet is-enabled haskond.service"]  # a query, not a change
+    would = [ln for ln in out.splitlines() if "would run:" in ln]
+    assert any("systemctl enable haskond.service" in ln for ln in would)
+    commands = [ln.split("would run: ", 1)[1] for ln in would]
+    udevadm = [c for c in commands if c.startswith("udevadm")]
+    if udevd:
+        assert udevadm == [
+            "udevadm control --reload",
+            "udevadm trigger --subsystem-match=tty --action=add",
+        ]
+    else:
+        assert udevadm == []
+        assert "udevd is not running" in out
 
 
 # ------------------------------------------------------------------------------- venv

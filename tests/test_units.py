@@ -161,7 +161,11 @@ HASKOND = (SYSTEMD / "haskond.service").read_text(encoding="utf-8")
             "/opt/rfkon/venv/bin/haskond run --config /etc/rfkon/haskond.toml"
             " --state-dir /var/lib/haskond",
         ),
-        ("ExecReload", "/bin/kill -HUP $MAINPID"),
+        (
+            "ExecReload",
+            "/opt/rfkon/venv/bin/haskond reload --config /etc/rfkon/haskond.toml"
+            " --state-dir /var/lib/haskond",
+        ),
         ("Restart", "on-failure"),
         ("User", "haskond"),
         ("SupplementaryGroups", "dialout"),
@@ -197,6 +201,36 @@ def test_exec_start_flags_match_the_cli_contract() -> None:
     argv = values(HASKOND, "Service", "ExecStart")[0].split()
     assert argv[1] == "run"
     assert [a for a in argv[2:] if a.startswith("--")] == ["--config", "--state-dir"]
+
+
+@pytest.mark.parametrize("unit", UNITS, ids=lambda p: p.name)
+def test_units_stop_retry_and_limit_as_a_real_systemd_showed(unit: Path) -> None:
+    """Issue 13 section 7: KillMode=control-group also SIGTERMed a running iw (a failed scan
+    logged at every stop); a config error (exit 2) was retried for nothing; manual restarts
+    used up StartLimitBurst=5 in 300 s."""
+    text = unit.read_text(encoding="utf-8")
+    assert values(text, "Service", "KillMode") == ["mixed"]
+    assert values(text, "Service", "RestartPreventExitStatus") == ["2"]
+    burst = int(values(text, "Unit", "StartLimitBurst")[0])
+    interval_s = int(values(text, "Unit", "StartLimitIntervalSec")[0].rstrip("s"))
+    restart_s = int(values(text, "Service", "RestartSec")[0].rstrip("s"))
+    assert burst >= 10 and interval_s <= 120  # an operator's few restarts are not refused
+    assert burst * restart_s < interval_s  # a crash loop still ends in a failed unit
+
+
+def test_exec_reload_waits_within_the_reload_timeout() -> None:
+    """ExecReload= is the waiting ``haskond reload`` (not ``kill -HUP``), with the daemon's
+    own --config and --state-dir, and its default wait ends before systemd's timeout
+    (TimeoutStartSec= bounds ExecReload=)."""
+    from haskond import reloadctl
+
+    argv = values(HASKOND, "Service", "ExecReload")[0].split()
+    run = values(HASKOND, "Service", "ExecStart")[0].split()
+    assert argv[0] == run[0] and argv[1] == "reload"
+    assert argv[2:] == run[2:]  # the same --config and --state-dir as the daemon
+    assert "--timeout" not in argv
+    timeout_s = int(values(HASKOND, "Service", "TimeoutStartSec")[0].rstrip("s"))
+    assert timeout_s > reloadctl.DEFAULT_TIMEOUT_S
 
 
 # ------------------------------------------------------------------------------ udev rule
