@@ -4,7 +4,8 @@
 ``listen``, and the tools ``reload``, ``config``, ``map`` and ``view``. Each family lives in
 its own module (``haskond/cli_<family>.py``, ``reloadctl``, ``view.cli``) with
 ``add_parser(sub)``, which registers its parser(s) and sets ``func`` (``run(args) -> exit
-status``) on each; to add a family, write such a module and list it in :data:`FAMILIES`. Only these modules of haskond print (ruff T20).
+status``) on each; to add a family, write such a module and list it in :data:`FAMILIES`.
+Only these modules of haskond print (ruff T20).
 """
 
 from __future__ import annotations
