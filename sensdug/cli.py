@@ -55,7 +55,7 @@ def _read_config(path: str | None) -> str:
 def _konsens_serve(args: argparse.Namespace) -> int:
     from haskond.service import Notifier
     from sensdug.config import parse_konsens_config
-    from sensdug.konsens import Konsens
+    from sensdug.konsens import Konsens, KonsensStartError
 
     cfg = parse_konsens_config(
         _read_config(args.config),
@@ -88,7 +88,11 @@ def _konsens_serve(args: argparse.Namespace) -> int:
             notifier.stopping()
             await server.close()
 
-    asyncio.run(serve())
+    try:
+        asyncio.run(serve())
+    except KonsensStartError as err:  # the port is taken, a TLS file is missing, ...
+        print(f"konsens: {err}", file=sys.stderr)
+        return 1
     return 0
 
 

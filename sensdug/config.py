@@ -20,6 +20,8 @@ from haskond.configspec import TableParser, build_section, load_toml, merge_sour
 from haskond.errors import ConfigError
 from sensdug.protocol import MAX_LINE_BYTES, Position
 
+MAX_LINE_LIMIT = 4 * 2**20  # the largest max_line_bytes: its document stays far below 16 MB
+
 __all__ = [
     "KonsensConfig",
     "SensdugConfig",
@@ -48,19 +50,22 @@ class KonsensConfig:
     listen: str = "127.0.0.1:7447"
     mongo: str = "mongodb://127.0.0.1:27017"
     db: str = "rfkon"
-    max_line_bytes: int = MAX_LINE_BYTES
-    max_connections: int = 256
+    max_line_bytes: int = MAX_LINE_BYTES  # at most MAX_LINE_LIMIT (BSON holds 16 MB)
+    max_connections: int = 256  # counted from accept, TLS handshakes included
+    max_handshakes: int = 32  # TLS handshakes in progress at once; beyond: closed
+    auth_grace_s: float = 10.0  # from accept to the first valid (authorized) message
     line_timeout_s: float = 10.0  # a started line must end within this (slowloris)
-    idle_timeout_s: float = 900.0  # a silent connection is closed after this
+    idle_timeout_s: float = 900.0  # no non-blank line for this long: closed
     flood_window: int = 64  # of the last this many replies ...
     flood_errors: int = 32  # ... this many errors cut the connection off
     max_pending: int = 20_000  # messages waiting for MongoDB; beyond: "busy"
+    max_pending_bytes: int = 64 * 2**20  # their estimated memory; beyond: "busy"
     max_inflight_per_connection: int = 512  # unanswered lines read ahead per connection
     batch_max: int = 1000  # documents per insert_many
     writers: int = 2  # concurrent insert_many calls (worker threads)
     db_timeout_s: float = 5.0  # server selection / socket timeout of a write
     db_retry_s: float = 1.0  # while MongoDB is down: probe interval
-    max_future_s: float = 300.0  # a node clock may run this far ahead
+    max_future_s: float = 300.0  # a scan further ahead of our clock is flagged (stored)
     tls_cert: str | None = None  # PEM certificate chain: TLS when set (with tls_key)
     tls_key: str | None = None
     tokens: Mapping[str, str] = field(default_factory=dict)  # node -> token; empty = no auth
@@ -70,10 +75,17 @@ class KonsensConfig:
         for name in (
             "max_line_bytes", "max_connections", "flood_window", "flood_errors",
             "max_pending", "max_inflight_per_connection", "batch_max", "writers",
+            "max_handshakes", "max_pending_bytes",
         ):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ConfigError(f"konsens.{name}: must be >= 1, not {getattr(self, name)!r}")
-        for name in ("line_timeout_s", "idle_timeout_s", "db_timeout_s", "db_retry_s"):
+        if self.max_line_bytes > MAX_LINE_LIMIT:
+            raise ConfigError(
+                f"konsens.max_line_bytes: at most {MAX_LINE_LIMIT} (a MongoDB document holds"
+                f" 16 MB), not {self.max_line_bytes}"
+            )
+        for name in ("line_timeout_s", "idle_timeout_s", "db_timeout_s", "db_retry_s",
+                     "auth_grace_s"):  # fmt: skip
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"konsens.{name}: must be > 0 seconds, not {v!r}")

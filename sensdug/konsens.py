@@ -4,18 +4,25 @@
 worker threads). docs/konsens-protocol.md describes the behaviour; in short:
 
 * every line is answered, in order, on its connection; a bad line gets an error ack and
-  the connection stays usable; a blank line is ignored (keep-alive);
-* an ``ok`` ack is sent only after MongoDB acknowledged the batch holding the message;
-  a duplicate ``msg_id`` is ``ok`` and stored once;
+  the connection stays usable; a blank line is ignored (and is no sign of life);
+* an ``ok`` ack is sent only after MongoDB acknowledged (journaled) the batch holding the
+  message; a duplicate ``msg_id`` from the same node is ``ok`` and stored once; a scan
+  whose clock is ahead of ours is stored and flagged (``clock_skew_s``);
 * MongoDB down: the batch in flight and every message until a probe succeeds get
-  ``db_unavailable``; probes every ``db_retry_s``; recovery needs no restart;
-* bounded memory: at most ``max_pending`` messages wait for MongoDB (beyond: ``busy``),
-  at most ``max_inflight_per_connection`` unanswered lines per connection (then the
-  server stops reading that socket: TCP back-pressure), lines at most ``max_line_bytes``,
-  at most ``max_connections`` connections (beyond: one ``busy`` ack, then closed);
+  ``db_unavailable``; probes every ``db_retry_s``; recovery needs no restart; a document
+  BSON cannot hold is answered ``invalid`` alone, the rest of its batch is written;
+* bounded memory: at most ``max_pending`` messages and ``max_pending_bytes`` of their
+  estimated memory wait for MongoDB (beyond: ``busy``), at most
+  ``max_inflight_per_connection`` unanswered lines per connection (then the server stops
+  reading that socket: TCP back-pressure), lines at most ``max_line_bytes``, at most
+  ``max_connections`` connections counted from accept, TLS handshakes included (beyond:
+  one ``busy`` ack on plain TCP, then closed), at most ``max_handshakes`` of them in a
+  TLS handshake;
 * cut off: a connection with ``flood_errors`` protocol errors among its last
-  ``flood_window`` replies, a line not finished within ``line_timeout_s`` (slowloris), a
-  connection silent for ``idle_timeout_s`` or not reading its acks for as long.
+  ``flood_window`` replies, one without a valid (with tokens: authorized) message within
+  ``auth_grace_s`` of accept, a line not finished within ``line_timeout_s`` (slowloris),
+  no non-blank line for ``idle_timeout_s``, or not reading its acks for as long. Every
+  way out of a connection frees its slot (a stalled ack writer aborts the socket).
 """
 
 from __future__ import annotations
@@ -44,13 +51,20 @@ from sensdug.protocol import (
     decode_line,
     encode_ack,
 )
-from sensdug.store import Store, StoreUnavailable, to_document
+from sensdug.store import Store, StoreUnavailable, pending_bytes, to_document
 
-__all__ = ["Konsens", "KonsensInThread", "KonsensStats", "server_ssl_context"]
+__all__ = [
+    "Konsens",
+    "KonsensInThread",
+    "KonsensStartError",
+    "KonsensStats",
+    "server_ssl_context",
+]
 
 log = logging.getLogger(__name__)
 
 READ_CHUNK = 65536
+WRITE_BUFFER_BYTES = 65536  # unsent acks of one connection before the writer waits
 
 
 @dataclass(slots=True)
@@ -58,16 +72,22 @@ class KonsensStats:
     """Counters of a :class:`Konsens` (logged at exit; read by tests and benchmarks)."""
 
     connections: int = 0  # accepted
-    active: int = 0  # open now
+    active: int = 0  # open now (from accept: TLS handshakes included)
+    handshaking: int = 0  # in a TLS handshake now
     refused_limit: int = 0  # closed at once: connection limit
+    refused_handshakes: int = 0  # closed at once: too many TLS handshakes in progress
     lines: int = 0  # non-blank lines read
     stored: int = 0  # documents inserted
     duplicates: int = 0  # acknowledged ok, already stored
     batches: int = 0  # insert_many calls that returned
+    clock_skew: int = 0  # stored with clock_skew_s: the node's clock was ahead of ours
     errors: dict[str, int] = field(default_factory=dict)  # error acks by code
     cut_flood: int = 0
     cut_slow: int = 0
     cut_idle: int = 0
+    cut_unread: int = 0  # did not read its acks for idle_timeout_s
+    cut_grace: int = 0  # no valid (authorized) message within auth_grace_s
+    cut_handshake: int = 0  # TLS handshake failed or timed out
     db_outages: int = 0  # transitions MongoDB up -> down
 
     def count_error(self, code: str) -> None:
@@ -83,10 +103,17 @@ def server_ssl_context(cert: str, key: str) -> ssl.SSLContext:
     return ctx
 
 
+class KonsensStartError(RuntimeError):
+    """KONSENS cannot start: the listen address is taken or not ours, or the TLS files
+    cannot be loaded. The message names the address or the file (one line)."""
+
+
 @dataclass(slots=True)
 class _Job:
     doc: dict[str, Any]
+    msg_id: str
     tech: str
+    cost: int  # estimated bytes held until the job is answered (store.pending_bytes)
     future: asyncio.Future[Ack]
 
 
@@ -98,6 +125,7 @@ class _Batcher:
         self._cfg = cfg
         self._stats = stats
         self._pending: collections.deque[_Job] = collections.deque()
+        self.pending_bytes = 0  # of the jobs queued or being written, not yet answered
         self._wake = asyncio.Event()
         self._db_up = asyncio.Event()
         self._pool = ThreadPoolExecutor(cfg.writers + 1, thread_name_prefix="konsens-db")
@@ -112,16 +140,42 @@ class _Batcher:
         self._tasks = [loop.create_task(self._writer()) for _ in range(self._cfg.writers)]
         self._tasks.append(loop.create_task(self._prober()))
 
-    def submit(self, m: NodeMessage, received_t: float) -> asyncio.Future[Ack]:
+    def submit(self, m: NodeMessage, received_t: float, line_bytes: int) -> asyncio.Future[Ack]:
+        """Queue ``m`` (received at ``received_t``, from a line of ``line_bytes``); the
+        future is its ack (already done when refused at once)."""
         fut: asyncio.Future[Ack] = asyncio.get_running_loop().create_future()
+        cost = pending_bytes(m, line_bytes)
         if not self._db_up.is_set():
             fut.set_result(Ack(m.msg_id, False, "db_unavailable", "MongoDB is unreachable"))
-        elif len(self._pending) >= self._cfg.max_pending:
+        elif (
+            len(self._pending) >= self._cfg.max_pending
+            or self.pending_bytes + cost > self._cfg.max_pending_bytes
+        ):
             fut.set_result(Ack(m.msg_id, False, "busy", "too many messages pending"))
         else:
-            self._pending.append(_Job(to_document(m, received_t), m.tech, fut))
+            doc = to_document(m, received_t, max_future_s=self._cfg.max_future_s)
+            if "clock_skew_s" in doc:
+                self._stats.clock_skew += 1
+                if self._stats.clock_skew == 1:  # then only counted: one clock, many scans
+                    log.warning(
+                        "node %s's clock is %.0f s ahead of ours: storing its scans flagged"
+                        " (clock_skew_s); check NTP on both",
+                        m.node,
+                        doc["clock_skew_s"],
+                    )
+            self.pending_bytes += cost
+            self._pending.append(_Job(doc, m.msg_id, m.tech, cost, fut))
             self._wake.set()
         return fut
+
+    def _answer(self, job: _Job, ack: Ack) -> None:
+        """Resolve ``job`` with ``ack`` (once) and release its bytes."""
+        if job.future.done():
+            return
+        self.pending_bytes -= job.cost
+        if not ack.ok:
+            self._stats.count_error(ack.error or "")
+        job.future.set_result(ack)
 
     async def _writer(self) -> None:
         loop = asyncio.get_running_loop()
@@ -155,28 +209,20 @@ class _Batcher:
                 self._stats.batches += 1
                 self._stats.stored += res.inserted
                 self._stats.duplicates += res.duplicates
-                failed = set(res.failed)
+                failed, unstorable = set(res.failed), set(res.unstorable)
                 for i, job in enumerate(jobs):
-                    if job.future.done():
-                        continue
-                    if i in failed:
-                        self._stats.count_error("db_unavailable")
-                        job.future.set_result(
-                            Ack(
-                                job.doc["_id"],
-                                False,
-                                "db_unavailable",
-                                "MongoDB refused the document",
-                            )
-                        )
+                    if i in unstorable:
+                        detail = "MongoDB cannot hold this document (not BSON)"
+                        self._answer(job, Ack(job.msg_id, False, "invalid", detail))
+                    elif i in failed:
+                        detail = "MongoDB refused the document"
+                        self._answer(job, Ack(job.msg_id, False, "db_unavailable", detail))
                     else:
-                        job.future.set_result(Ack(job.doc["_id"], True))
+                        self._answer(job, Ack(job.msg_id, True))
 
     def _fail(self, jobs: list[_Job], code: str, detail: str) -> None:
         for job in jobs:
-            if not job.future.done():
-                self._stats.count_error(code)
-                job.future.set_result(Ack(job.doc["_id"], False, code, detail))
+            self._answer(job, Ack(job.msg_id, False, code, detail))
 
     def _down(self, why: str) -> None:
         if self._db_up.is_set():
@@ -228,10 +274,13 @@ class _Batcher:
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
+_Reply = asyncio.Future[Ack] | Ack | None  # None: the last item, close after it
+
+
 class Konsens:
     """The collector: :meth:`start` binds ``cfg.listen`` (port 0: any free port, see
     :attr:`port`), :meth:`close` stops. ``store`` defaults to a :class:`Store` on
-    ``cfg.mongo`` / ``cfg.db``; ``clock`` gives Unix seconds (received_t, future check)."""
+    ``cfg.mongo`` / ``cfg.db``; ``clock`` gives Unix seconds (received_t, skew flag)."""
 
     def __init__(
         self,
@@ -244,33 +293,48 @@ class Konsens:
         self.stats = KonsensStats()
         self._store = store or Store(cfg.mongo, cfg.db, timeout_s=cfg.db_timeout_s)
         self._clock = clock
-        self._server: asyncio.Server | None = None
+        self._listeners: list[socket.socket] = []
+        self._acceptors: list[asyncio.Task[None]] = []
         self._batcher: _Batcher | None = None
         self._conns: set[asyncio.Task[Any]] = set()
         self._writers: set[asyncio.StreamWriter] = set()
         self._ssl: ssl.SSLContext | None = None
         self.port = 0
 
+    @property
+    def pending_bytes(self) -> int:
+        """Estimated bytes of the messages waiting for MongoDB (bounded by
+        ``max_pending_bytes``)."""
+        return self._batcher.pending_bytes if self._batcher is not None else 0
+
     async def start(self) -> None:
-        """Bind and begin serving; MongoDB may still be down (probed in the background)."""
+        """Bind and begin serving; MongoDB may still be down (probed in the background).
+        Raises :class:`KonsensStartError` when the address cannot be bound or the TLS
+        files cannot be loaded (the store is closed then: nothing is left to close)."""
         host, port = parse_host_port(self.cfg.listen, "konsens.listen", any_port=True)
         ctx = None
         if self.cfg.tls_cert and self.cfg.tls_key:
-            ctx = server_ssl_context(self.cfg.tls_cert, self.cfg.tls_key)
+            try:
+                ctx = server_ssl_context(self.cfg.tls_cert, self.cfg.tls_key)
+            except (OSError, ssl.SSLError) as err:
+                self._store.close()
+                raise KonsensStartError(
+                    f"cannot load TLS certificate {self.cfg.tls_cert} / key"
+                    f" {self.cfg.tls_key}: {err}"
+                ) from None
         self._ssl = ctx
+        try:
+            self._listeners = await _listen(host, port)
+        except OSError as err:
+            self._store.close()
+            raise KonsensStartError(
+                f"cannot listen on {self.cfg.listen}: {err.strerror or err}"
+            ) from None
         self._batcher = _Batcher(self._store, self.cfg, self.stats)
         self._batcher.start()
-        self._server = await asyncio.start_server(
-            self._on_connect,
-            host,
-            port,
-            ssl=ctx,
-            ssl_handshake_timeout=self.cfg.line_timeout_s if ctx else None,
-            limit=READ_CHUNK,
-            reuse_address=True,
-            backlog=512,
-        )
-        self.port = int(self._server.sockets[0].getsockname()[1])
+        loop = asyncio.get_running_loop()
+        self._acceptors = [loop.create_task(self._accept(sock)) for sock in self._listeners]
+        self.port = int(self._listeners[0].getsockname()[1])
         log.info(
             "KONSENS listening on %s:%d (%s, auth %s), MongoDB %s db %s",
             host,
@@ -288,16 +352,18 @@ class Konsens:
 
     async def close(self) -> None:
         """Stop accepting, close connections, fail what is pending, close the store."""
-        if self._server is not None:
-            self._server.close()
+        for t in self._acceptors:
+            t.cancel()
+        for t in self._acceptors:
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
+        for sock in self._listeners:
+            sock.close()
         for t in list(self._conns):
             t.cancel()
         for t in list(self._conns):
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
-        if self._server is not None:
-            with contextlib.suppress(Exception):
-                await self._server.wait_closed()
         if self._batcher is not None:
             await self._batcher.close()
         for w in list(self._writers):
@@ -309,99 +375,152 @@ class Konsens:
 
     # ------------------------------------------------------------------ connections
 
-    async def _on_connect(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        task = asyncio.current_task()
-        assert task is not None
-        self._writers.add(writer)
-        try:
-            await self._connection(task, reader, writer)
-        finally:
-            self._writers.discard(writer)
+    async def _accept(self, listener: socket.socket) -> None:
+        """Accept connections on ``listener``; each counts from here (a TLS handshake is
+        part of its connection, not a step before it)."""
+        loop = asyncio.get_running_loop()
+        while True:
+            try:
+                conn, peer = await loop.sock_accept(listener)
+            except OSError as err:  # EMFILE, ECONNABORTED, ...: the listener stays open
+                log.warning("accept failed: %s", err)
+                await asyncio.sleep(0.1)
+                continue
+            if self.stats.active >= self.cfg.max_connections:
+                self.stats.refused_limit += 1
+                log.warning(
+                    "connection from %s refused: limit of %d reached",
+                    peer,
+                    self.cfg.max_connections,
+                )
+                if self._ssl is None:  # a TLS client could not read a plain-text answer
+                    with contextlib.suppress(OSError):  # a fresh socket: the send fits
+                        conn.send(encode_ack(Ack(None, False, "busy", "connection limit reached")))
+                conn.close()
+                continue
+            self.stats.connections += 1
+            self.stats.active += 1
+            task = loop.create_task(self._connection(conn, peer, loop.time()))
+            self._conns.add(task)
+            task.add_done_callback(self._conns.discard)
 
-    async def _connection(
-        self, task: asyncio.Task[Any], reader: asyncio.StreamReader, writer: asyncio.StreamWriter
-    ) -> None:
-        peer = writer.get_extra_info("peername")
-        if self.stats.active >= self.cfg.max_connections:
-            self.stats.refused_limit += 1
-            log.warning(
-                "connection from %s refused: limit of %d reached", peer, self.cfg.max_connections
-            )
-            with contextlib.suppress(Exception):
-                writer.write(encode_ack(Ack(None, False, "busy", "connection limit reached")))
-                await asyncio.wait_for(writer.drain(), 1.0)
-            await _close(writer)
-            return
-        sock = writer.get_extra_info("socket")
-        if sock is not None:
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
-        self.stats.connections += 1
-        self.stats.active += 1
-        self._conns.add(task)
+    async def _connection(self, conn: socket.socket, peer: object, accepted: float) -> None:
+        writer: asyncio.StreamWriter | None = None
         try:
-            await self._serve(reader, writer, peer)
+            with contextlib.suppress(OSError):
+                conn.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+            streams = await self._open(conn, peer, accepted)
+            if streams is None:
+                return
+            reader, writer = streams
+            self._writers.add(writer)
+            await self._serve(reader, writer, peer, accepted)
         except (ConnectionError, ssl.SSLError, OSError) as err:
             log.debug("connection %s ended: %s", peer, err)
         except asyncio.CancelledError:
-            pass  # close() ends every connection; asyncio's callback must not see this
+            pass  # close() ends every connection
         finally:
             self.stats.active -= 1
-            self._conns.discard(task)
-            await _close(writer)
+            if writer is None:
+                conn.close()
+            else:
+                self._writers.discard(writer)
+                await _close(writer)
+
+    async def _open(
+        self, conn: socket.socket, peer: object, accepted: float
+    ) -> tuple[asyncio.StreamReader, asyncio.StreamWriter] | None:
+        """Streams on the accepted ``conn``, after the TLS handshake when TLS is on (within
+        the grace period, at most ``line_timeout_s``); None (counted, logged, the socket
+        closed) when refused or failed."""
+        loop = asyncio.get_running_loop()
+        reader = asyncio.StreamReader(limit=READ_CHUNK)
+        protocol = asyncio.StreamReaderProtocol(reader)
+        if self._ssl is None:
+            transport, _ = await loop.connect_accepted_socket(lambda: protocol, conn)
+            return reader, asyncio.StreamWriter(transport, protocol, reader, loop)
+        cfg = self.cfg
+        if self.stats.handshaking >= cfg.max_handshakes:
+            self.stats.refused_handshakes += 1
+            log.warning(
+                "connection from %s refused: %d TLS handshakes in progress",
+                peer,
+                self.stats.handshaking,
+            )
+            conn.close()
+            return None
+        timeout_s = max(0.01, min(cfg.line_timeout_s, accepted + cfg.auth_grace_s - loop.time()))
+        self.stats.handshaking += 1
+        try:
+            transport, _ = await asyncio.wait_for(
+                loop.connect_accepted_socket(
+                    lambda: protocol, conn, ssl=self._ssl, ssl_handshake_timeout=timeout_s
+                ),
+                timeout_s + 1.0,
+            )
+        except (ssl.SSLError, OSError, TimeoutError) as err:  # ConnectionError is an OSError
+            self.stats.cut_handshake += 1
+            log.info("TLS handshake with %s failed: %s", peer, err or type(err).__name__)
+            conn.close()
+            return None
+        finally:
+            self.stats.handshaking -= 1
+        return reader, asyncio.StreamWriter(transport, protocol, reader, loop)
 
     async def _serve(
-        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, peer: object
+        self,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+        peer: object,
+        accepted: float,
     ) -> None:
         cfg = self.cfg
         loop = asyncio.get_running_loop()
         splitter = LineSplitter(cfg.max_line_bytes)
-        replies: asyncio.Queue[asyncio.Future[Ack] | Ack | None] = asyncio.Queue(
-            cfg.max_inflight_per_connection
-        )
+        replies: asyncio.Queue[_Reply] = asyncio.Queue(cfg.max_inflight_per_connection)
         recent: collections.deque[bool] = collections.deque(maxlen=cfg.flood_window)
         n_errors = 0
-        replier = loop.create_task(self._reply(replies, writer))
+        replier = loop.create_task(self._reply(replies, writer, peer))
         line_started: float | None = None
+        last_line = accepted  # the last non-blank line: blank lines are no sign of life
+        admitted = False  # a valid (with tokens: authorized) message arrived
         try:
             while not replier.done():
                 now = loop.time()
-                if splitter.mid_line:
-                    if line_started is None:
-                        line_started = now
-                    timeout = line_started + cfg.line_timeout_s - now
-                else:
+                if not splitter.mid_line:
                     line_started = None
-                    timeout = cfg.idle_timeout_s
+                elif line_started is None:
+                    line_started = now
+                deadline, why = last_line + cfg.idle_timeout_s, "idle"
+                if not admitted and accepted + cfg.auth_grace_s < deadline:
+                    deadline, why = accepted + cfg.auth_grace_s, "grace"
+                if line_started is not None and line_started + cfg.line_timeout_s < deadline:
+                    deadline, why = line_started + cfg.line_timeout_s, "slow"
                 try:
-                    chunk = await asyncio.wait_for(reader.read(READ_CHUNK), max(timeout, 0.0))
+                    chunk = await asyncio.wait_for(reader.read(READ_CHUNK), max(deadline - now, 0))
                 except TimeoutError:
-                    if splitter.mid_line:
-                        self.stats.cut_slow += 1
-                        log.warning(
-                            "cut off %s: line not finished within %g s", peer, cfg.line_timeout_s
-                        )
-                    else:
-                        self.stats.cut_idle += 1
-                        log.info("closing %s: idle for %g s", peer, cfg.idle_timeout_s)
+                    self._cut(why, peer)
                     return
-                if not chunk:
-                    await replies.put(None)  # EOF: answer what was read, then close
-                    await replier
+                if not chunk:  # EOF: answer what was read, then close
+                    if await _put(replies, None, replier):
+                        await asyncio.wait({replier})
                     return
                 lines = splitter.feed(chunk)
                 if lines:  # a line ended: the clock of the one now pending starts now
                     line_started = loop.time() if splitter.mid_line else None
                 for line in lines:
-                    item, error = self._answer(line)
+                    item, error, valid = self._answer(line)
                     if item is None:
                         continue
+                    last_line = loop.time()
+                    admitted = admitted or valid
                     if error:
                         n_errors += 1
                     if len(recent) == recent.maxlen and recent[0]:
                         n_errors -= 1
                     recent.append(error)
-                    await replies.put(item)
+                    if not await _put(replies, item, replier):
+                        return  # the ack writer gave up (it aborted the socket)
                     if n_errors >= cfg.flood_errors:
                         self.stats.cut_flood += 1
                         log.warning(
@@ -410,8 +529,8 @@ class Konsens:
                             n_errors,
                             len(recent),
                         )
-                        await replies.put(None)
-                        await replier
+                        if await _put(replies, None, replier):
+                            await asyncio.wait({replier})
                         return
         finally:
             if not replier.done():
@@ -419,47 +538,66 @@ class Konsens:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await replier  # also retrieves a write error that ended it
 
-    def _answer(self, line: bytes | object) -> tuple[asyncio.Future[Ack] | Ack | None, bool]:
-        """The reply item for one line and whether it is a protocol error."""
+    def _cut(self, why: str, peer: object) -> None:
+        """Count and log the end of a connection by one of its deadlines."""
+        if why == "grace":
+            self.stats.cut_grace += 1
+            log.info(
+                "closing %s: no valid%s message within %g s",
+                peer,
+                " authorized" if self.cfg.tokens else "",
+                self.cfg.auth_grace_s,
+            )
+        elif why == "slow":
+            self.stats.cut_slow += 1
+            log.warning("cut off %s: line not finished within %g s", peer, self.cfg.line_timeout_s)
+        else:
+            self.stats.cut_idle += 1
+            log.info("closing %s: no line for %g s", peer, self.cfg.idle_timeout_s)
+
+    def _answer(self, line: bytes | object) -> tuple[_Reply, bool, bool]:
+        """The reply item for one line (None for a blank line), whether it is a protocol
+        error, and whether the line was a valid (with tokens: authorized) message."""
         if line is OVERLONG:
             ack = Ack(None, False, "too_large", f"line over {self.cfg.max_line_bytes} bytes")
             self.stats.count_error("too_large")
-            return ack, True
+            return ack, True, False
         assert isinstance(line, bytes)
         if not line.strip():
-            return None, False
+            return None, False, False
         self.stats.lines += 1
         now = self._clock()
         try:
-            m = decode_line(
-                line,
-                now_s=now,
-                max_future_s=self.cfg.max_future_s,
-                max_line_bytes=self.cfg.max_line_bytes,
-            )
+            m = decode_line(line, max_line_bytes=self.cfg.max_line_bytes)
         except ProtocolError as err:
             self.stats.count_error(err.code)
             log.debug("bad line: %s", err)
-            return Ack(err.msg_id, False, err.code, err.detail), True
+            return Ack(err.msg_id, False, err.code, err.detail), True, False
+        except Exception as err:  # a validation bug must cost one line, not the connection
+            self.stats.count_error("invalid")
+            log.error("line refused by an unexpected %s: %s", type(err).__name__, err)
+            return Ack(None, False, "invalid", "the line could not be read"), True, False
         if self.cfg.tokens and not self._authorized(m):
             self.stats.count_error("unauthorized")
-            return Ack(
-                m.msg_id, False, "unauthorized", f"bad or missing token for node {m.node}"
-            ), True
+            detail = f"bad or missing token for node {m.node}"
+            return Ack(m.msg_id, False, "unauthorized", detail), True, False
         assert self._batcher is not None
-        fut = self._batcher.submit(m, now)
+        fut = self._batcher.submit(m, now, len(line))
         if fut.done() and not fut.result().ok:
             self.stats.count_error(fut.result().error or "")
-        return fut, False
+        return fut, False, True
 
     def _authorized(self, m: NodeMessage) -> bool:
         expected = self.cfg.tokens.get(m.node)
         if expected is None or m.token is None:
             return False
-        return hmac.compare_digest(expected.encode(), m.token.encode())
+        # surrogatepass: a token is valid UTF-8 after decode_line; this only keeps the
+        # comparison total (a str that is not would compare unequal, not raise)
+        got = m.token.encode("utf-8", "surrogatepass")
+        return hmac.compare_digest(expected.encode("utf-8", "surrogatepass"), got)
 
     async def _reply(
-        self, replies: asyncio.Queue[asyncio.Future[Ack] | Ack | None], writer: asyncio.StreamWriter
+        self, replies: asyncio.Queue[_Reply], writer: asyncio.StreamWriter, peer: object
     ) -> None:
         while True:
             item = await replies.get()
@@ -467,13 +605,60 @@ class Konsens:
                 return
             ack = item if isinstance(item, Ack) else await item
             writer.write(encode_ack(ack))
-            if replies.empty() or writer.transport.get_write_buffer_size() > 1 << 18:
+            if replies.empty() or writer.transport.get_write_buffer_size() > WRITE_BUFFER_BYTES:
                 try:
                     await asyncio.wait_for(writer.drain(), self.cfg.idle_timeout_s)
                 except TimeoutError:
-                    self.stats.cut_idle += 1
-                    log.warning("cut off a client that does not read its acks")
+                    self.stats.cut_unread += 1
+                    log.warning(
+                        "cut off %s: it did not read its acks for %g s",
+                        peer,
+                        self.cfg.idle_timeout_s,
+                    )
+                    writer.transport.abort()  # the reader sees EOF; its slot is freed
                     return
+
+
+async def _put(replies: asyncio.Queue[_Reply], item: _Reply, replier: asyncio.Task[None]) -> bool:
+    """Queue ``item`` for the ack writer ``replier``; False when it ended first (a put
+    must never wait for a writer that will not take it)."""
+    if not replies.full():
+        replies.put_nowait(item)
+        return True
+    put = asyncio.ensure_future(replies.put(item))
+    try:
+        await asyncio.wait({put, replier}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        if not put.done():
+            put.cancel()
+    return put.done() and not put.cancelled()
+
+
+async def _listen(host: str, port: int) -> list[socket.socket]:
+    """Listening sockets on every address of ``host`` (as asyncio.start_server binds);
+    raises OSError (address in use, not ours, unknown host)."""
+    loop = asyncio.get_running_loop()
+    infos = await loop.getaddrinfo(
+        host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+    )
+    socks: list[socket.socket] = []
+    try:
+        for family, kind, proto, _, addr in dict.fromkeys(infos):
+            sock = socket.socket(family, kind, proto)
+            socks.append(sock)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if family == socket.AF_INET6:
+                sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+            if port == 0 and socks[0] is not sock:  # port 0: the first one's, everywhere
+                addr = (addr[0], socks[0].getsockname()[1], *addr[2:])
+            sock.bind(addr)
+            sock.listen(512)
+            sock.setblocking(False)
+    except OSError:
+        for sock in socks:
+            sock.close()
+        raise
+    return socks
 
 
 async def _close(writer: asyncio.StreamWriter) -> None:
@@ -526,7 +711,12 @@ class KonsensInThread:
             await self.server.start()
             return True if wait_db_s is None else await self.server.wait_db(wait_db_s)
 
-        if not asyncio.run_coroutine_threadsafe(_start(), self._loop).result():
+        try:
+            up = asyncio.run_coroutine_threadsafe(_start(), self._loop).result()
+        except BaseException:  # e.g. KonsensStartError: end the thread, then say why
+            self.stop()
+            raise
+        if not up:
             self.stop()
             raise RuntimeError("KONSENS: MongoDB did not come up")
         return self

@@ -1,6 +1,7 @@
 """The KONSENS wire protocol: one JSON object a line over TCP, and its ack.
 
-[P] pure: bytes in, records out; no I/O, no clock (the receiver passes ``now_s``).
+[P] pure: bytes in, records out; no I/O, no clock (the receiver passes its time to
+:func:`clock_skew_s`).
 docs/konsens-protocol.md is the reference; in short:
 
 * :class:`NodeMessage` (``v``, ``msg_id``, ``node``, ``tech``, ``t``, optional ``pos``,
@@ -9,7 +10,12 @@ docs/konsens-protocol.md is the reference; in short:
 * :class:`Ack` <-> :func:`encode_ack` / :func:`decode_ack`.
 * Every violation raises :class:`ProtocolError` with an error ``code`` (``invalid``,
   ``too_large``, ...), a ``detail`` naming the field, and the ``msg_id`` when it was
-  readable, so the receiver can answer ``{"ack": msg_id, "ok": false, ...}``.
+  readable, so the receiver can answer ``{"ack": msg_id, "ok": false, ...}``. Nothing
+  a line holds makes :func:`decode_line` raise anything else (huge numbers, deep
+  nesting, lone surrogates: ``invalid``), and every accepted string is valid UTF-8, so
+  MongoDB (BSON) can store every message it accepts.
+* A node clock ahead of the receiver's is not the scan's fault: :func:`clock_skew_s`
+  flags it, nothing refuses it.
 * :class:`LineSplitter` cuts a byte stream into lines with a bounded buffer; an overlong
   line is reported once (:data:`OVERLONG`) and skipped up to its newline.
 """
@@ -19,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import reprlib
 from dataclasses import dataclass
 from typing import Any, Final
 
@@ -38,6 +45,7 @@ __all__ = [
     "Position",
     "ProtocolError",
     "Reading",
+    "clock_skew_s",
     "decode_ack",
     "decode_line",
     "encode_ack",
@@ -56,7 +64,7 @@ RSS_MIN_DBM: Final = -120.0
 RSS_MAX_DBM: Final = 0.0
 FREQ_MAX_MHZ: Final = 100_000  # 60 GHz band tops out near 70 GHz
 T_MIN_S: Final = 946_684_800.0  # 2000-01-01: a node without a set clock is refused
-MAX_FUTURE_S: Final = 300.0  # default: a node's clock may run this far ahead
+MAX_FUTURE_S: Final = 300.0  # default: a node clock further ahead is flagged (not refused)
 MAX_ABS_COORD_M: Final = 1e6
 TECHS: Final = ("wifi", "bt")
 
@@ -68,6 +76,7 @@ ERROR_CODES: Final = DO_NOT_RESEND | RESEND_LATER
 _MAC = re.compile(r"[0-9a-f]{2}(?::[0-9a-f]{2}){5}")
 _NODE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:@-]*")
 _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+_SURROGATE = re.compile(r"[\ud800-\udfff]")
 _MESSAGE_KEYS = frozenset({"v", "msg_id", "node", "tech", "t", "pos", "readings", "token"})
 _POS_KEYS = frozenset({"x", "y", "floor", "map"})
 _WIFI_KEYS = frozenset({"mac", "rss", "freq", "ssid"})
@@ -151,7 +160,10 @@ def _is_number(v: object) -> bool:
 def _finite(v: object, name: str, msg_id: str | None) -> float:
     if not _is_number(v):
         raise _invalid(f"{name} must be a number, not {type(v).__name__}", msg_id)
-    f = float(v)  # type: ignore[arg-type]
+    try:
+        f = float(v)  # type: ignore[arg-type]
+    except OverflowError:  # an integer of hundreds of digits
+        raise _invalid(f"{name} is out of range", msg_id) from None
     if not math.isfinite(f):
         raise _invalid(f"{name} must be finite", msg_id)
     return f
@@ -191,13 +203,19 @@ def _check_node(v: object, msg_id: str) -> str:
     return s
 
 
-def _check_t(v: object, msg_id: str, now_s: float | None, max_future_s: float) -> float:
+def _check_t(v: object, msg_id: str) -> float:
     t = _finite(v, "t", msg_id)
     if t < T_MIN_S:
         raise _invalid(f"t {t:.3f} is before 2000-01-01: the node's clock is not set", msg_id)
-    if now_s is not None and t > now_s + max_future_s:
-        raise _invalid(f"t is {t - now_s:.0f} s in the future (limit {max_future_s:g} s)", msg_id)
     return t
+
+
+def clock_skew_s(t: float, now_s: float, max_future_s: float = MAX_FUTURE_S) -> float | None:
+    """How far (s) a scan time ``t`` is ahead of the receiver's clock ``now_s`` when that
+    is more than ``max_future_s``, else None. The scan is stored either way (flagged):
+    the clocks disagree, and either may be the wrong one (a collector booted before NTP)."""
+    ahead = t - now_s
+    return ahead if ahead > max_future_s else None
 
 
 def _check_mac(v: object, name: str, msg_id: str) -> str:
@@ -259,9 +277,7 @@ def _position(d: object, msg_id: str) -> Position:
     return Position(x, y, floor, map_id)
 
 
-def _message(
-    d: dict[str, Any], *, now_s: float | None, max_future_s: float, max_readings: int
-) -> NodeMessage:
+def _message(d: dict[str, Any], *, max_readings: int) -> NodeMessage:
     raw_id = d.get("msg_id")
     msg_id = _check_msg_id(raw_id) if "msg_id" in d else None
     if msg_id is None:
@@ -269,7 +285,8 @@ def _message(
     _unknown_keys(d, _MESSAGE_KEYS, "message", msg_id)
     v = d.get("v")
     if isinstance(v, bool) or v != PROTOCOL_VERSION:
-        raise _invalid(f"unsupported protocol version {v!r} (this server speaks 1)", msg_id)
+        shown = reprlib.repr(v)  # bounded: v may be a long string or nested deeply
+        raise _invalid(f"unsupported protocol version {shown} (this server speaks 1)", msg_id)
     for key in ("node", "tech", "t", "readings"):
         if key not in d:
             raise _invalid(f"{key} is missing", msg_id)
@@ -277,7 +294,7 @@ def _message(
     tech = d["tech"]
     if tech not in TECHS:
         raise _invalid(f"tech must be one of {', '.join(TECHS)}", msg_id)
-    t = _check_t(d["t"], msg_id, now_s, max_future_s)
+    t = _check_t(d["t"], msg_id)
     raw = d["readings"]
     if not isinstance(raw, list):
         raise _invalid("readings must be an array", msg_id)
@@ -302,18 +319,17 @@ def _loads(line: bytes | str) -> Any:
 def decode_line(
     line: bytes | str,
     *,
-    now_s: float | None = None,
-    max_future_s: float = MAX_FUTURE_S,
     max_line_bytes: int = MAX_LINE_BYTES,
     max_readings: int = MAX_READINGS,
 ) -> NodeMessage:
     """Parse and validate one line (trailing ``\\r\\n`` / ``\\n`` allowed).
 
-    ``now_s`` (Unix s, the receiver's clock) enables the future-timestamp check. Raises
-    :class:`ProtocolError`: ``too_large`` for a line over ``max_line_bytes`` or more than
-    ``max_readings`` readings, ``invalid`` for anything else (bad UTF-8 or JSON, a wrong
-    type or range, an unknown field). MACs are lower-cased; integral floats become ints
-    for ``freq`` and ``floor``.
+    Raises :class:`ProtocolError` and nothing else: ``too_large`` for a line over
+    ``max_line_bytes`` or more than ``max_readings`` readings, ``invalid`` for anything
+    else (bad UTF-8 or JSON, nesting too deep, a lone surrogate escape such as
+    ``"\\udc80"`` that no UTF-8 store can hold, a wrong type or range, an unknown field).
+    MACs are lower-cased; integral floats become ints for ``freq`` and ``floor``. The
+    node's ``t`` is not compared with any clock here (see :func:`clock_skew_s`).
     """
     data = line.encode("utf-8", "surrogatepass") if isinstance(line, str) else line
     data = data.rstrip(b"\r\n")
@@ -327,7 +343,33 @@ def decode_line(
         raise _invalid(f"not JSON: {str(err)[:120]}", None) from err
     if not isinstance(doc, dict):
         raise _invalid(f"a message is a JSON object, not {type(doc).__name__}", None)
-    return _message(doc, now_s=now_s, max_future_s=max_future_s, max_readings=max_readings)
+    # Raw UTF-8 cannot hold a surrogate (strict decoding above); only a \\u escape can.
+    if b"\\u" in data:
+        _refuse_surrogates(doc)
+    try:
+        return _message(doc, max_readings=max_readings)
+    except RecursionError as err:  # a defensive bound: nested values are refused above
+        raise _invalid("nesting too deep", None) from err
+
+
+def _refuse_surrogates(doc: dict[str, Any]) -> None:
+    """Raise ``invalid`` when any key or string in ``doc`` holds a lone surrogate (JSON
+    allows the escape, UTF-8 and BSON do not). Iterative: depth costs no stack."""
+    raw_id = doc.get("msg_id")
+    msg_id = raw_id if isinstance(raw_id, str) and not _SURROGATE.search(raw_id) else None
+    stack: list[Any] = [doc]
+    while stack:
+        o = stack.pop()
+        if isinstance(o, dict):
+            stack.extend(o.keys())
+            stack.extend(o.values())
+        elif isinstance(o, list):
+            stack.extend(o)
+        elif isinstance(o, str) and (hit := _SURROGATE.search(o)):
+            raise _invalid(
+                f"a string holds the lone surrogate \\u{ord(hit.group()):04x} (not UTF-8)",
+                msg_id if msg_id is not None and len(msg_id) <= MAX_MSG_ID_CHARS else None,
+            )
 
 
 def message_to_dict(m: NodeMessage) -> dict[str, Any]:

@@ -80,7 +80,7 @@ def test_message_stored_as_the_schema_says(
     received = doc.pop("received_t")
     assert before <= received <= time.time()
     assert doc == {
-        "_id": "n1-1", "v": 1, "node": "n1", "tech": "wifi", "t": d["t"],
+        "_id": "n1/n1-1", "msg_id": "n1-1", "v": 1, "node": "n1", "tech": "wifi", "t": d["t"],
         "pos": {"x": 2.4, "y": 3.6, "floor": 1, "map": "lab"}, "n_readings": 2,
         "readings": [
             {"mac": "aa:bb:cc:dd:00:00", "rss": -40.0, "freq": 2412, "ssid": "lab"},
@@ -118,7 +118,7 @@ def test_pipelined_lines_are_answered_in_order_and_duplicates_stored_once(
     c.send(*(as_line(wifi_doc(i, n=30)) for i in ids))
     assert [a["ack"] if a and a["ok"] else a for a in c.acks(len(ids))] == ids
     stored = docs(mongo_server, mongo_db)
-    assert sorted(d["_id"] for d in stored) == sorted(set(ids))
+    assert sorted(d["msg_id"] for d in stored) == sorted(set(ids))
     assert konsens.stats.stored == 300 and konsens.stats.duplicates == 3
     # and again on a new connection, after everything was written
     c2 = LineClient(konsens.port)
@@ -341,7 +341,7 @@ def test_token_auth(mongo_server: MongoServer, mongo_db: str) -> None:
             assert a is not None and (a["ok"], a["error"]) == (False, "unauthorized"), d
         assert c.exchange(wifi_doc("e", token="s3cret")) == {"ack": "e", "ok": True}
         (doc,) = docs(mongo_server, mongo_db)
-        assert doc["_id"] == "e" and "token" not in doc
+        assert doc["msg_id"] == "e" and "token" not in doc
 
 
 def test_tls(mongo_server: MongoServer, mongo_db: str, tmp_path: Path) -> None:
@@ -353,7 +353,7 @@ def test_tls(mongo_server: MongoServer, mongo_db: str, tmp_path: Path) -> None:
         plain = LineClient(k.port, timeout_s=5)
         plain.send(as_line(wifi_doc("plain")))
         assert plain.closed_by_server()  # a TLS server does not speak plain JSON
-        assert [d["_id"] for d in docs(mongo_server, mongo_db)] == ["tls-1"]
+        assert [d["msg_id"] for d in docs(mongo_server, mongo_db)] == ["tls-1"]
 
 
 # --------------------------------------------------------------------------- MongoDB outage
@@ -378,7 +378,7 @@ def test_mongodb_down_then_back_recovers_by_itself(own_mongo_server: MongoServer
         wait_for(lambda: (c.exchange(wifi_doc("after")) or {}).get("ok") is True,
                  what="KONSENS to find MongoDB again")  # fmt: skip
         assert k.stats.db_outages == 1
-    stored = {d["_id"] for d in docs(own_mongo_server, "rfkon")}
+    stored = {d["msg_id"] for d in docs(own_mongo_server, "rfkon")}
     assert {"before", "after"} <= stored
 
 
@@ -406,7 +406,7 @@ def test_busy_when_the_pending_batch_is_full(mongo_server: MongoServer, mongo_db
         acks = c.acks(3)
         assert [a["ack"] for a in acks] == ids  # type: ignore[index]
         assert [a["ok"] or a["error"] for a in acks] == [True, "busy", "busy"]  # type: ignore[index]
-        assert [d["_id"] for d in docs(mongo_server, mongo_db)] == ["p0"]
+        assert [d["msg_id"] for d in docs(mongo_server, mongo_db)] == ["p0"]
         assert c.exchange(wifi_doc("p1")) == {"ack": "p1", "ok": True}  # a resend later works
 
 
@@ -446,7 +446,7 @@ def test_konsens_serve_cli(mongo_server: MongoServer, mongo_db: str, tmp_path: P
     assert proc.returncode == 0, err
     assert notify.fields()[-1] == "STOPPING=1"
     assert "KONSENS stopped" in err
-    assert [d["_id"] for d in docs(mongo_server, mongo_db)] == ["cli-1"]
+    assert [d["msg_id"] for d in docs(mongo_server, mongo_db)] == ["cli-1"]
 
 
 def test_konsens_cli_config_errors_name_the_key(tmp_path: Path) -> None:

@@ -46,7 +46,7 @@ def line(d: Any) -> bytes:
 
 
 def test_decode_normalises() -> None:
-    m = decode_line(line(good()), now_s=NOW)
+    m = decode_line(line(good()))
     assert m == NodeMessage(
         "n1-0001",
         "n1",
@@ -88,7 +88,6 @@ BAD: list[tuple[Any, str, str]] = [
     (good(tech="lora"), "invalid", "tech must be one of"),
     (good(t="now"), "invalid", "t must be a number"),
     (good(t=12.0), "invalid", "clock is not set"),
-    (good(t=NOW + 3600), "invalid", "in the future"),
     (good(readings={}), "invalid", "readings must be an array"),
     (good(readings=[{"mac": "zz", "rss": -50, "freq": 2412, "ssid": ""}]), "invalid", "not a MAC"),
     (
@@ -132,7 +131,7 @@ BAD: list[tuple[Any, str, str]] = [
 @pytest.mark.parametrize(("doc", "code", "words"), BAD, ids=[b[2] for b in BAD])
 def test_bad_messages_name_the_problem(doc: Any, code: str, words: str) -> None:
     with pytest.raises(ProtocolError) as info:
-        decode_line(line(doc), now_s=NOW)
+        decode_line(line(doc))
     assert info.value.code == code
     assert words in info.value.detail
     readable = (
