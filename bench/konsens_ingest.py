@@ -6,7 +6,8 @@ with its own TCP connection that sends its pre-encoded lines in windows of ``--w
 and reads one ack per line, as sensdug does. Measured: from the first line to the last
 ack, messages/s and readings/s that MongoDB acknowledged (and the stored count is
 checked). The ceiling is pymongo's own ``insert_many`` (batches of ``--batch``, the same
-documents as KONSENS stores) against the same server in the same run.
+documents as KONSENS stores, with KONSENS's journaled write concern ``j: true``) against
+the same server in the same run; the unjournaled ceiling is reported beside it.
 
     python bench/konsens_ingest.py [--agents 8] [--messages 500] [--json]
 """
@@ -49,12 +50,13 @@ def make_messages(agent: int, k: int, t0: float) -> list[NodeMessage]:
     return out
 
 
-def ceiling(uri: str, db: str, n: int, batch: int) -> float:
-    """Documents per second of raw ``insert_many(ordered=False)`` of ``n`` documents."""
+def ceiling(uri: str, db: str, n: int, batch: int, journal: bool = True) -> float:
+    """Documents per second of raw ``insert_many(ordered=False)`` of ``n`` documents
+    (journaled, as KONSENS writes, unless ``journal`` is False)."""
     import pymongo
 
     docs = [to_document(m, time.time()) for m in make_messages(99, n, time.time() - 3600)]
-    with pymongo.MongoClient(uri) as c:
+    with pymongo.MongoClient(uri, journal=journal) as c:
         col = c[db][COLLECTIONS["wifi"]]
         col.insert_one({"_id": "warm-up"})
         t = time.perf_counter()
@@ -135,6 +137,7 @@ def main() -> None:
     with server:
         n = args.agents * args.messages
         ceil_docs = ceiling(server.uri, f"bench_ceiling_{uuid.uuid4().hex[:8]}", n, args.batch)
+        loose = ceiling(server.uri, f"bench_ceiling_{uuid.uuid4().hex[:8]}", n, args.batch, False)
         r = ingest(server.uri, f"bench_ingest_{uuid.uuid4().hex[:8]}", args.agents,
                    args.messages, args.window)  # fmt: skip
     mps = r["messages"] / r["seconds"]
@@ -146,15 +149,16 @@ def main() -> None:
         "readings_per_s": round(mps * READINGS, 1),
         "ceiling_readings_per_s": round(ceil_docs * READINGS, 1),
         "ratio_to_ceiling": round(mps / ceil_docs, 3),
+        "ceiling_unjournaled_readings_per_s": round(loose * READINGS, 1),
         "server": "nx-27017" if not args.mongo else "MONGODB",
         "machine": machine(),
     }
     text = (
         f"{args.agents} agents x {args.messages} messages x {READINGS} readings via KONSENS: "
         f"{mps:,.0f} messages/s = {mps * READINGS:,.0f} readings/s stored\n"
-        f"raw pymongo insert_many ceiling (batches of {args.batch}): {ceil_docs:,.0f} docs/s = "
-        f"{ceil_docs * READINGS:,.0f} readings/s\nratio to ceiling: {mps / ceil_docs:.3f} "
-        f"(target >= 0.5)"
+        f"raw pymongo insert_many ceiling (batches of {args.batch}, j: true): {ceil_docs:,.0f} "
+        f"docs/s = {ceil_docs * READINGS:,.0f} readings/s (unjournaled: {loose * READINGS:,.0f})"
+        f"\nratio to ceiling: {mps / ceil_docs:.3f} (target >= 0.5)"
     )
     emit(result, args.json, text)
 

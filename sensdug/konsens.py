@@ -65,6 +65,10 @@ log = logging.getLogger(__name__)
 
 READ_CHUNK = 65536
 WRITE_BUFFER_BYTES = 65536  # unsent acks of one connection before the writer waits
+# The kernel's send buffer of a connection (Linux doubles it): acks are small, and without
+# a cap autotuning lets a client that never reads pin megabytes and make KONSENS answer
+# tens of thousands of lines before back-pressure reaches it.
+SEND_BUFFER_BYTES = 65536
 
 
 @dataclass(slots=True)
@@ -409,6 +413,7 @@ class Konsens:
         try:
             with contextlib.suppress(OSError):
                 conn.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+                conn.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
             streams = await self._open(conn, peer, accepted)
             if streams is None:
                 return

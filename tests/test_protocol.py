@@ -18,6 +18,7 @@ from sensdug.protocol import (
     Position,
     ProtocolError,
     Reading,
+    clock_skew_s,
     decode_ack,
     decode_line,
     encode_ack,
@@ -88,6 +89,26 @@ BAD: list[tuple[Any, str, str]] = [
     (good(tech="lora"), "invalid", "tech must be one of"),
     (good(t="now"), "invalid", "t must be a number"),
     (good(t=12.0), "invalid", "clock is not set"),
+    # numbers no float holds, strings no UTF-8 store holds: invalid, never another error
+    (good(t=10**400), "invalid", "t is out of range"),
+    (good(pos={"x": 10**400, "y": 2, "floor": 0, "map": "m"}), "invalid", "pos.x is out of range"),
+    (good(pos={"x": 1, "y": -(10**400), "floor": 0, "map": "m"}), "invalid", "pos.y is out"),
+    (
+        good(readings=[{"mac": "aa:bb:cc:dd:ee:01", "rss": -(10**400), "freq": 1, "ssid": ""}]),
+        "invalid",
+        "readings[0].rss is out of range",
+    ),
+    (good(v=10**400), "invalid", "version"),
+    (good(token="\udc80"), "invalid", "lone surrogate \\udc80"),
+    (good(msg_id="\ud800"), "invalid", "lone surrogate \\ud800"),
+    (good(pos={"x": 1, "y": 2, "floor": 0, "map": "\udfff"}), "invalid", "lone surrogate"),
+    (
+        good(readings=[{"mac": "aa:bb:cc:dd:ee:01", "rss": -50, "freq": 1, "ssid": "a\udc80"}]),
+        "invalid",
+        "lone surrogate \\udc80",
+    ),
+    ({**good(), "\udc80": 1}, "invalid", "lone surrogate"),
+    (good(v=[[[[[[[[[[1]]]]]]]]]]), "invalid", "version [[[[[[[...]]]]]]] (this"),
     (good(readings={}), "invalid", "readings must be an array"),
     (good(readings=[{"mac": "zz", "rss": -50, "freq": 2412, "ssid": ""}]), "invalid", "not a MAC"),
     (
@@ -138,6 +159,7 @@ def test_bad_messages_name_the_problem(doc: Any, code: str, words: str) -> None:
         isinstance(doc, dict)
         and isinstance(doc.get("msg_id"), str)
         and words != ("control character")
+        and doc["msg_id"].isprintable()  # a lone surrogate is not: it cannot be echoed
     )
     if readable and 0 < len(doc["msg_id"]) <= 128:
         assert info.value.msg_id == doc["msg_id"]
@@ -145,12 +167,29 @@ def test_bad_messages_name_the_problem(doc: Any, code: str, words: str) -> None:
 
 @pytest.mark.parametrize(
     "raw",
-    [b"", b"not json", b"\xff\xfe{}", b'{"v": NaN}', b'{"t": Infinity}', b"[" * 60_000, b"{"],
-)
+    [b"", b"not json", b"\xff\xfe{}", b'{"v": NaN}', b'{"t": Infinity}', b"[" * 60_000, b"{",
+     b'{"t": ' + b"9" * 5000 + b"}", b'{"msg_id": "a", "v": ' + b"[" * 900 + b"]" * 900 + b"}"],
+)  # fmt: skip
 def test_garbage_is_invalid_without_msg_id(raw: bytes) -> None:
     with pytest.raises(ProtocolError) as info:
         decode_line(raw)
-    assert info.value.code == "invalid" and info.value.msg_id is None
+    assert info.value.code == "invalid" and info.value.msg_id in (None, "a")
+
+
+def test_a_valid_surrogate_pair_is_one_character() -> None:
+    r = {"mac": "aa:bb:cc:dd:ee:01", "rss": -50, "freq": 2412, "ssid": "\U0001f600"}
+    raw = json.dumps(good(readings=[r])).encode()  # ensure_ascii: "\\ud83d\\ude00"
+    assert b"\\ud83d\\ude00" in raw
+    assert decode_line(raw).readings[0].ssid == "\U0001f600"
+
+
+def test_a_clock_ahead_is_flagged_not_refused() -> None:
+    m = decode_line(line(good(t=NOW + 3600)))  # no clock in decode_line: accepted
+    assert m.t == NOW + 3600
+    assert clock_skew_s(m.t, NOW) == 3600.0
+    assert clock_skew_s(NOW + 300, NOW) is None  # within the default 300 s
+    assert clock_skew_s(NOW + 301, NOW, max_future_s=300) == 301.0
+    assert clock_skew_s(NOW - 9999, NOW) is None  # behind: not flagged (t is the scan's)
 
 
 def test_line_limit() -> None:

@@ -52,7 +52,7 @@ def fake_iw(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> FakeIw:
 
 def stored_ids(server: MongoServer, db: str, coll: str = WIFI) -> list[str]:
     with server.client() as c:
-        return [d["_id"] for d in c[db][coll].find({}, {"_id": 1})]
+        return [d["msg_id"] for d in c[db][coll].find({}, {"msg_id": 1})]
 
 
 def agent_config(tmp_path: Path, port: int, **over: Any) -> SensdugConfig:

@@ -1,0 +1,315 @@
+"""KONSENS under hostile clients: good traffic with and without 50 of them running.
+
+Runs a real ``konsens serve`` (its own process, TLS on with a self-signed certificate made
+by ``openssl``, unless ``--plain``) against a MongoDB server (``--mongo URI``, else an
+nx-27017 started for the run). Good clients are agent threads as in
+bench/konsens_ingest.py: each sends K messages of 30 WiFi readings in windows of 64 lines
+and reads one ack per line; measured are messages/s from the first line to the last ack
+and the p99 of the per-message ack latency (a window's send to that message's ack).
+
+The good run is done twice: alone, then while ``--hostile`` clients run, in four kinds
+taking turns: *non-readers* (a 4 KiB receive buffer, pipelining valid lines and never
+reading an ack), *slowloris* (one byte of a line every 0.5 s), *poisoners* (a window of
+lines with a lone surrogate ``"\\udc80"`` every 0.1 s, resent forever), and
+*handshake-only* (connect and say nothing: no ClientHello under TLS, no line in plain).
+Each reconnects when KONSENS closes it. After they leave, the connections the KONSENS
+process holds on its port (its slots, counted from /proc) must come back to the count
+before, and its RSS is reported before, after and in between; a last good run checks it
+serves as before. All traffic is to 127.0.0.1; every client and
+every wait is bounded (``--max-s``).
+
+    python bench/konsens_hostile.py [--agents 4] [--messages 300] [--hostile 50] [--json]
+
+Targets: good messages/s with hostile clients >= 0.8 of without; slots back to the
+baseline after they leave; no RSS growth beyond noise.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `python bench/...` works
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+
+import contextlib
+import json
+import os
+import socket
+import ssl
+import subprocess
+import tempfile
+import threading
+import time
+import uuid
+from typing import Any
+
+from bench.common import ROOT, emit, machine, parser
+from bench.konsens_ingest import READINGS, make_messages
+from sensdug.protocol import encode_line
+
+KINDS = ("non-reader", "slowloris", "poisoner", "handshake-only")
+WINDOW = 64
+
+
+def proc_conns(pid: int, port: int) -> int:
+    """Connections process ``pid`` holds on its listening ``port`` (its slots: TCP
+    sockets of the process, from /proc, with that local port, not listening)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        with contextlib.suppress(OSError):
+            link = os.readlink(f"/proc/{pid}/fd/{fd}")
+            if link.startswith("socket:["):
+                inodes.add(link[8:-1])
+    n = 0
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with contextlib.suppress(OSError):
+            for row in Path(table).read_text().splitlines()[1:]:
+                f = row.split()
+                listening = f[3] == "0A"
+                if int(f[1].rsplit(":", 1)[1], 16) == port and f[9] in inodes and not listening:
+                    n += 1
+    return n
+
+
+def proc_rss_mb(pid: int) -> float:
+    """Resident memory of process ``pid``, MB."""
+    for row in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if row.startswith("VmRSS:"):
+            return int(row.split()[1]) / 1024
+    return float("nan")
+
+
+def start_konsens(uri: str, db: str, conf: Path) -> tuple[subprocess.Popen[str], int]:
+    cmd = [sys.executable, "-c", "from sensdug.cli import konsens_main as m; raise SystemExit(m())",
+           "--log-level", "error", "serve", "--config", str(conf), "--listen", "127.0.0.1:0",
+           "--mongo", uri, "--db", db]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
+    assert proc.stdout is not None
+    first = proc.stdout.readline()
+    if not first.startswith("konsens: listening on"):
+        proc.kill()
+        raise SystemExit(f"konsens did not start: {first!r}")
+    return proc, int(first.rsplit(":", 1)[1])
+
+
+class Link:
+    """How clients reach KONSENS: plain TCP, or TLS trusting ``cert``."""
+
+    def __init__(self, port: int, cert: Path | None) -> None:
+        self.port = port
+        self.ctx = ssl.create_default_context(cafile=str(cert)) if cert else None
+
+    def raw(self, rcvbuf: int | None = None) -> socket.socket:
+        s = socket.socket()
+        if rcvbuf:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        s.settimeout(10)
+        s.connect(("127.0.0.1", self.port))
+        return s
+
+    def open(self, rcvbuf: int | None = None) -> socket.socket:
+        s = self.raw(rcvbuf)
+        if self.ctx is not None:
+            s = self.ctx.wrap_socket(s, server_hostname="localhost")
+        return s
+
+
+def good_agent(link: Link, lines: list[bytes], latencies: list[float], errors: list[str]) -> None:
+    with link.open() as s:
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        f = s.makefile("rb")
+        for i in range(0, len(lines), WINDOW):
+            chunk = lines[i : i + WINDOW]
+            t = time.perf_counter()
+            s.sendall(b"".join(chunk))
+            for _ in chunk:
+                ack = f.readline()
+                latencies.append(time.perf_counter() - t)
+                if b'"ok":true' not in ack:
+                    errors.append(ack.decode(errors="replace"))
+
+
+def good_run(link: Link, agents: int, k: int) -> dict[str, float]:
+    t0 = time.time() - 60
+    lines = [[encode_line(m) for m in make_messages(a, k, t0)] for a in range(agents)]  # new ids
+    latencies: list[float] = []
+    errors: list[str] = []
+    threads = [threading.Thread(target=good_agent, args=(link, ls, latencies, errors))
+               for ls in lines]  # fmt: skip
+    t = time.perf_counter()
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    dt = time.perf_counter() - t
+    if errors or len(latencies) != agents * k:
+        raise SystemExit(f"good clients not served: {len(latencies)} acks; {errors[:3]}")
+    latencies.sort()
+    return {
+        "messages_per_s": agents * k / dt,
+        "ack_p99_ms": 1000 * latencies[int(0.99 * (len(latencies) - 1))],
+    }
+
+
+def hostile(kind: int, link: Link, stop: threading.Event, counts: dict[str, int]) -> None:
+    """One hostile client of ``KINDS[kind]`` until ``stop``, reconnecting when closed."""
+    name = KINDS[kind]
+    node = f"evil{kind}"
+    valid = encode_line(make_messages(90 + kind, 1, time.time() - 60)[0])
+    reading = {"mac": "aa:bb:cc:dd:ee:ff", "rss": -50, "freq": 2412, "ssid": "\udc80"}
+    poison = json.dumps({"v": 1, "msg_id": "poison", "node": node, "tech": "wifi",
+                         "t": time.time(), "readings": [reading]}).encode() + b"\n"  # fmt: skip
+    while not stop.is_set():
+        try:
+            s = link.raw() if name == "handshake-only" else link.open(4096)
+        except OSError:
+            stop.wait(0.2)
+            continue
+        counts[name] += 1
+        s.settimeout(0.5)
+        try:
+            if name == "non-reader":
+                with_room = True
+                while with_room and not stop.is_set():
+                    try:
+                        s.sendall(valid * 200)
+                    except TimeoutError:
+                        with_room = False  # the server stopped reading this socket
+                stop.wait(3600)  # hold it, never reading, until the run ends
+            elif name == "slowloris":
+                while not stop.is_set():
+                    s.sendall(b"{")
+                    stop.wait(0.5)
+            elif name == "poisoner":
+                f = s.makefile("rb")
+                while not stop.is_set():
+                    s.sendall(poison * WINDOW)
+                    for _ in range(WINDOW):
+                        if not f.readline():
+                            raise ConnectionError("cut off")
+                    stop.wait(0.1)
+            else:  # handshake-only: hold the connection until the server closes it
+                while not stop.is_set():
+                    try:
+                        if s.recv(1) == b"":
+                            break
+                    except TimeoutError:
+                        continue
+        except (OSError, ssl.SSLError):
+            pass
+        finally:
+            s.close()
+
+
+def wait_until(cond: Any, max_s: float) -> bool:
+    deadline = time.monotonic() + max_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def run(args: Any, uri: str) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory(prefix="konsens-hostile-") as tmp:
+        conf = Path(tmp) / "konsens.toml"
+        cert = None
+        if args.plain:
+            conf.write_text("[konsens]\n")
+        else:
+            from realparts_konsens import make_cert
+
+            cert, key = make_cert(Path(tmp))
+            conf.write_text(f'[konsens]\ntls_cert = "{cert}"\ntls_key = "{key}"\n')
+        db = f"bench_hostile_{uuid.uuid4().hex[:8]}"
+        proc, port = start_konsens(uri, db, conf)
+        link = Link(port, cert)
+        try:
+            good_run(link, args.agents, max(10, args.messages // 5))  # warm-up
+            time.sleep(0.5)
+            fds0, rss0 = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
+            alone = good_run(link, args.agents, args.messages)
+            stop = threading.Event()
+            counts = dict.fromkeys(KINDS, 0)
+            bad = [threading.Thread(target=hostile, args=(i % len(KINDS), link, stop, counts))
+                   for i in range(args.hostile)]  # fmt: skip
+            for th in bad:
+                th.start()
+            time.sleep(args.settle_s)  # the non-readers' bursts are over, the rest hold on
+            fds_during = proc_conns(proc.pid, port)
+            under = good_run(link, args.agents, args.messages)
+            rss_during = proc_rss_mb(proc.pid)
+            stop.set()
+            for th in bad:
+                th.join(args.max_s)
+            back = wait_until(lambda: proc_conns(proc.pid, port) <= fds0, args.max_s)
+            fds1, rss1 = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
+            again = good_run(link, args.agents, args.messages)
+        finally:
+            proc.terminate()
+            proc.wait(30)
+            import pymongo
+
+            with pymongo.MongoClient(uri) as c:
+                c.drop_database(db)
+    return {
+        "agents": args.agents,
+        "messages_per_agent": args.messages,
+        "readings_per_message": READINGS,
+        "hostile": args.hostile,
+        "tls": not args.plain,
+        "alone_messages_per_s": round(alone["messages_per_s"], 1),
+        "alone_ack_p99_ms": round(alone["ack_p99_ms"], 1),
+        "hostile_messages_per_s": round(under["messages_per_s"], 1),
+        "hostile_ack_p99_ms": round(under["ack_p99_ms"], 1),
+        "ratio": round(under["messages_per_s"] / alone["messages_per_s"], 3),
+        "after_messages_per_s": round(again["messages_per_s"], 1),
+        "hostile_connections": counts,
+        "slots_before": fds0,
+        "slots_during": fds_during,
+        "slots_after": fds1,
+        "slots_back_to_baseline": back,
+        "rss_mb_before": round(rss0, 1),
+        "rss_mb_during": round(rss_during, 1),
+        "rss_mb_after": round(rss1, 1),
+    }
+
+
+def main() -> None:
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--agents", type=int, default=4, help="good clients")
+    p.add_argument("--messages", type=int, default=300, help="messages per good client")
+    p.add_argument("--hostile", type=int, default=50, help="hostile clients (4 kinds in turn)")
+    p.add_argument("--settle-s", type=float, default=2.0, help="hostile head start, s")
+    p.add_argument("--max-s", type=float, default=30.0, help="bound of every wait, s")
+    p.add_argument("--plain", action="store_true", help="plain TCP instead of TLS")
+    p.add_argument("--mongo", help="MongoDB URI (default: start nx-27017 for the run)")
+    args = p.parse_args()
+    from realparts_mongo import MongoServer
+
+    server = MongoServer(args.mongo, use_env=False) if args.mongo else MongoServer(use_env=False)
+    with server:
+        r = run(args, server.uri)
+    r["server"] = "nx-27017" if not args.mongo else "MONGODB"
+    r["machine"] = machine()
+    text = (
+        f"{args.agents} good clients x {args.messages} messages "
+        f"({'plain TCP' if args.plain else 'TLS'})"
+        f"\nalone:            {r['alone_messages_per_s']:,.0f} messages/s, ack p99 "
+        f"{r['alone_ack_p99_ms']:.1f} ms\nwith {args.hostile} hostile: "
+        f"{r['hostile_messages_per_s']:,.0f} messages/s, ack p99 {r['hostile_ack_p99_ms']:.1f} ms"
+        f"\nratio {r['ratio']:.3f} (target >= 0.8); after they left: "
+        f"{r['after_messages_per_s']:,.0f} messages/s\nhostile connections made: "
+        f"{r['hostile_connections']}\nconnections held before / during / after: "
+        f"{r['slots_before']} / {r['slots_during']} / {r['slots_after']} (back to baseline: "
+        f"{r['slots_back_to_baseline']})"
+        f"\nRSS MB before / during / after: {r['rss_mb_before']} / {r['rss_mb_during']} / "
+        f"{r['rss_mb_after']}"
+    )
+    emit(r, args.json, text)
+
+
+if __name__ == "__main__":
+    main()
