@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -508,3 +509,17 @@ def test_serve_on_a_port_in_use_says_so_in_one_line() -> None:
     assert lines == [f"konsens: cannot listen on 127.0.0.1:{port}: Address already in use"], (
         r.stderr
     )
+
+
+def test_hostile_benchmark_runs_small() -> None:
+    root = Path(__file__).resolve().parent.parent
+    r = subprocess.run(
+        [sys.executable, str(root / "bench" / "konsens_hostile.py"), "--agents", "1",
+         "--messages", "10", "--hostile", "4", "--settle-s", "0.2", "--plain", "--json"],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "MONGODB_URI": ""},
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["hostile"] == 4 and out["alone_messages_per_s"] > 0 and out["ratio"] > 0
+    assert all(n >= 1 for n in out["hostile_connections"].values())
+    assert out["slots_back_to_baseline"] is True
