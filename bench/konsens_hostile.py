@@ -7,7 +7,8 @@ bench/konsens_ingest.py: each sends K messages of 30 WiFi readings in windows of
 and reads one ack per line; measured are messages/s from the first line to the last ack
 and the p99 of the per-message ack latency (a window's send to that message's ack).
 
-The good run is done twice: alone, then while ``--hostile`` clients run, in four kinds
+The good run is done twice: alone, then while ``--hostile`` clients run (measured once
+the non-readers' one burst each is over and ``--settle-s`` later), in four kinds
 taking turns: *non-readers* (a 4 KiB receive buffer, pipelining valid lines and never
 reading an ack), *slowloris* (one byte of a line every 0.5 s), *poisoners* (a window of
 lines with a lone surrogate ``"\\udc80"`` every 0.1 s, resent forever), and
@@ -153,10 +154,15 @@ def good_run(link: Link, agents: int, k: int) -> dict[str, float]:
     }
 
 
-def hostile(kind: int, link: Link, stop: threading.Event, counts: dict[str, int]) -> None:
-    """One hostile client of ``KINDS[kind]`` until ``stop``, reconnecting when closed."""
+def hostile(
+    kind: int, link: Link, stop: threading.Event, counts: dict[str, int], stuck: threading.Event
+) -> None:
+    """One hostile client of ``KINDS[kind]`` until ``stop``, reconnecting when closed; a
+    non-reader sets ``stuck`` once KONSENS stopped reading it (the others at once)."""
     name = KINDS[kind]
     node = f"evil{kind}"
+    if name != "non-reader":
+        stuck.set()
     valid = encode_line(make_messages(90 + kind, 1, time.time() - 60)[0])
     reading = {"mac": "aa:bb:cc:dd:ee:ff", "rss": -50, "freq": 2412, "ssid": "\udc80"}
     poison = json.dumps({"v": 1, "msg_id": "poison", "node": node, "tech": "wifi",
@@ -177,6 +183,7 @@ def hostile(kind: int, link: Link, stop: threading.Event, counts: dict[str, int]
                         s.sendall(valid * 200)
                     except TimeoutError:
                         with_room = False  # the server stopped reading this socket
+                stuck.set()
                 stop.wait(3600)  # hold it, never reading, until the run ends
             elif name == "slowloris":
                 while not stop.is_set():
@@ -233,11 +240,17 @@ def run(args: Any, uri: str) -> dict[str, Any]:
             alone = good_run(link, args.agents, args.messages)
             stop = threading.Event()
             counts = dict.fromkeys(KINDS, 0)
-            bad = [threading.Thread(target=hostile, args=(i % len(KINDS), link, stop, counts))
+            stuck = [threading.Event() for _ in range(args.hostile)]
+            bad = [threading.Thread(target=hostile,
+                                    args=(i % len(KINDS), link, stop, counts, stuck[i]))
                    for i in range(args.hostile)]  # fmt: skip
+            t_bad = time.perf_counter()
             for th in bad:
                 th.start()
-            time.sleep(args.settle_s)  # the non-readers' bursts are over, the rest hold on
+            # the non-readers' bursts (answered until back-pressure stops them) are over
+            all_stuck = wait_until(lambda: all(e.is_set() for e in stuck), args.max_s)
+            burst_s = time.perf_counter() - t_bad
+            time.sleep(args.settle_s)  # and what they queued is written; the rest hold on
             fds_during = proc_conns(proc.pid, port)
             under = good_run(link, args.agents, args.messages)
             rss_during = proc_rss_mb(proc.pid)
@@ -267,6 +280,9 @@ def run(args: Any, uri: str) -> dict[str, Any]:
         "ratio": round(under["messages_per_s"] / alone["messages_per_s"], 3),
         "after_messages_per_s": round(again["messages_per_s"], 1),
         "hostile_connections": counts,
+        "non_readers_stuck": all_stuck,
+        "non_reader_burst_s": round(burst_s, 2),
+        "settle_s": args.settle_s,
         "slots_before": fds0,
         "slots_during": fds_during,
         "slots_after": fds1,
@@ -282,7 +298,8 @@ def main() -> None:
     p.add_argument("--agents", type=int, default=4, help="good clients")
     p.add_argument("--messages", type=int, default=300, help="messages per good client")
     p.add_argument("--hostile", type=int, default=50, help="hostile clients (4 kinds in turn)")
-    p.add_argument("--settle-s", type=float, default=2.0, help="hostile head start, s")
+    p.add_argument("--settle-s", type=float, default=2.0,
+                   help="after the non-readers are stuck, before measuring, s")  # fmt: skip
     p.add_argument("--max-s", type=float, default=30.0, help="bound of every wait, s")
     p.add_argument("--plain", action="store_true", help="plain TCP instead of TLS")
     p.add_argument("--mongo", help="MongoDB URI (default: start nx-27017 for the run)")
