@@ -300,7 +300,7 @@ def main() -> None:
     p.add_argument("--hostile", type=int, default=50, help="hostile clients (4 kinds in turn)")
     p.add_argument("--settle-s", type=float, default=2.0,
                    help="after the non-readers are stuck, before measuring, s")  # fmt: skip
-    p.add_argument("--max-s", type=float, default=30.0, help="bound of every wait, s")
+    p.add_argument("--max-s", type=float, default=60.0, help="bound of every wait, s")
     p.add_argument("--plain", action="store_true", help="plain TCP instead of TLS")
     p.add_argument("--mongo", help="MongoDB URI (default: start nx-27017 for the run)")
     args = p.parse_args()
