@@ -118,18 +118,29 @@ class Link:
 
 
 def good_agent(link: Link, lines: list[bytes], latencies: list[float], errors: list[str]) -> None:
+    """Send ``lines`` in windows as sensdug does: a resend-later answer (busy,
+    db_unavailable) is resent after 0.1 s on the same connection; latency is counted from
+    a line's first send to its ``ok``."""
     with link.open() as s:
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         f = s.makefile("rb")
         for i in range(0, len(lines), WINDOW):
-            chunk = lines[i : i + WINDOW]
+            todo = lines[i : i + WINDOW]
             t = time.perf_counter()
-            s.sendall(b"".join(chunk))
-            for _ in chunk:
-                ack = f.readline()
-                latencies.append(time.perf_counter() - t)
-                if b'"ok":true' not in ack:
-                    errors.append(ack.decode(errors="replace"))
+            while todo:
+                s.sendall(b"".join(todo))
+                later = []
+                for line in todo:
+                    ack = f.readline()
+                    if b'"ok":true' in ack:
+                        latencies.append(time.perf_counter() - t)
+                    elif b'"busy"' in ack or b'"db_unavailable"' in ack:
+                        later.append(line)
+                    else:
+                        errors.append(ack.decode(errors="replace"))
+                todo = later
+                if todo:
+                    time.sleep(0.1)
 
 
 def good_run(link: Link, agents: int, k: int) -> dict[str, float]:
@@ -210,6 +221,11 @@ def hostile(
             s.close()
 
 
+def log(text: str) -> None:
+    """Progress on stderr (stdout is the result)."""
+    print(f"konsens_hostile: {text}", file=sys.stderr, flush=True)
+
+
 def wait_until(cond: Any, max_s: float) -> bool:
     deadline = time.monotonic() + max_s
     while time.monotonic() < deadline:
@@ -238,6 +254,7 @@ def run(args: Any, uri: str) -> dict[str, Any]:
             time.sleep(0.5)
             fds0, rss0 = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
             alone = good_run(link, args.agents, args.messages)
+            log(f"alone: {alone}")
             stop = threading.Event()
             counts = dict.fromkeys(KINDS, 0)
             stuck = [threading.Event() for _ in range(args.hostile)]
@@ -250,19 +267,26 @@ def run(args: Any, uri: str) -> dict[str, Any]:
             # the non-readers' bursts (answered until back-pressure stops them) are over
             all_stuck = wait_until(lambda: all(e.is_set() for e in stuck), args.max_s)
             burst_s = time.perf_counter() - t_bad
+            log(f"non-readers stuck: {all_stuck} after {burst_s:.1f} s")
             time.sleep(args.settle_s)  # and what they queued is written; the rest hold on
             fds_during = proc_conns(proc.pid, port)
             under = good_run(link, args.agents, args.messages)
+            log(f"under attack: {under}")
             rss_during = proc_rss_mb(proc.pid)
             stop.set()
+            deadline = time.monotonic() + args.max_s  # one bound for all of them
             for th in bad:
-                th.join(args.max_s)
+                th.join(max(0.0, deadline - time.monotonic()))
             back = wait_until(lambda: proc_conns(proc.pid, port) <= fds0, args.max_s)
             fds1, rss1 = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
             again = good_run(link, args.agents, args.messages)
         finally:
             proc.terminate()
-            proc.wait(30)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(30)
             import pymongo
 
             with pymongo.MongoClient(uri) as c:
