@@ -258,7 +258,7 @@ def run(args: Any, uri: str) -> dict[str, Any]:
             stop = threading.Event()
             counts = dict.fromkeys(KINDS, 0)
             stuck = [threading.Event() for _ in range(args.hostile)]
-            bad = [threading.Thread(target=hostile,
+            bad = [threading.Thread(target=hostile, daemon=True,  # a failed run ends them too
                                     args=(i % len(KINDS), link, stop, counts, stuck[i]))
                    for i in range(args.hostile)]  # fmt: skip
             t_bad = time.perf_counter()
@@ -270,10 +270,12 @@ def run(args: Any, uri: str) -> dict[str, Any]:
             log(f"non-readers stuck: {all_stuck} after {burst_s:.1f} s")
             time.sleep(args.settle_s)  # and what they queued is written; the rest hold on
             fds_during = proc_conns(proc.pid, port)
-            under = good_run(link, args.agents, args.messages)
+            try:
+                under = good_run(link, args.agents, args.messages)
+            finally:
+                rss_during = proc_rss_mb(proc.pid)
+                stop.set()
             log(f"under attack: {under}")
-            rss_during = proc_rss_mb(proc.pid)
-            stop.set()
             deadline = time.monotonic() + args.max_s  # one bound for all of them
             for th in bad:
                 th.join(max(0.0, deadline - time.monotonic()))
