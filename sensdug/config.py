@@ -60,7 +60,7 @@ class KonsensConfig:
     flood_errors: int = 32  # ... this many errors cut the connection off
     max_pending: int = 20_000  # messages waiting for MongoDB; beyond: "busy"
     max_pending_bytes: int = 64 * 2**20  # their estimated memory; beyond: "busy"
-    max_inflight_per_connection: int = 512  # unanswered lines read ahead per connection
+    max_inflight_per_connection: int = 64  # unanswered lines read ahead (sensdug window)
     batch_max: int = 1000  # documents per insert_many
     writers: int = 2  # concurrent insert_many calls (worker threads)
     db_timeout_s: float = 5.0  # server selection / socket timeout of a write
