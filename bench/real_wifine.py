@@ -1,7 +1,11 @@
-"""Real walked trajectories: the particle filter against single-scan 3-NN on WiFine floor 5.
+"""Real walked trajectories: the particle filter against single-scan 3-NN on WiFine floors
+5 and 6, sparser surveys of each, and real lift rides between them on a two-floor map.
 
-Data: ``bench/data/wifine_floor5/`` (IS2AI/WiFine, MIT; origin in its README.md): 15 training
-walks (3008 scans) and 20 test walks (693 scans), one scan every ~5 s, 1-2 m apart.
+Data (IS2AI/WiFine, MIT; origin in each README.md): ``bench/data/wifine_floor5/`` (15
+training walks, 3008 scans; 20 test walks, 693 scans) and ``bench/data/wifine_floor6/`` (15
+training walks, 1823 scans; 20 test walks, 679 scans), one scan every ~5 s, 1-2 m apart;
+``bench/data/wifine_floor6/multifloor/`` 6 test and 6 validation walks that ride between
+floors 5 and 6 (``floorID`` 1 = floor 5, 2 = floor 6).
 
 Protocol (``bench/data/wifine_floor5/README.md``, issue 9):
 
@@ -26,10 +30,24 @@ Protocol (``bench/data/wifine_floor5/README.md``, issue 9):
   (-105 dBm for a missing value on either side); ``knn_all_scans``, 3-NN on cell means over
   all of a cell's rows with -105 dBm filled in for the misses.
 
+* **Per floor** (``floor5``, ``floor6``): the above; ``sparse``: the same filter on maps
+  built from a third (training walks 1, 4, 7, ...: ``walks[::3]``) and from two thirds
+  (every walk but the third of each group of three) of the training walks.
+* **Multifloor**: one map of both floors (``RadioMap.from_samples(..., floors=...)``, each
+  floor binned as above, no transition areas declared), each ride walk in order with a
+  fresh, uniformly initialised filter over both floors, default options. Scored from the
+  6th scan: the errors as above and ``floor_correct`` (the fraction of scans whose reported
+  floor is the true one); per floor change (the first scan on the new floor) the delay in
+  scans until the reported floor is right (0: right at once), ``switch_delay_scans_max``
+  their maximum. ``single_floor_mean_m``: the filter's mean error on floors 5 and 6 (their
+  scored scans pooled), the figure the rides' error is held against (issue 16: at most
+  1.1 x). ``val``: the same on the validation rides.
+
 Seeds: walk ``w``'s filter and odometry noise derive from ``--seed`` with
 ``numpy.random.SeedSequence([seed, w, stream])``.
 
-    python bench/real_wifine.py [--particles 5000] [--seed 0] [--walks N] [--json]
+    python bench/real_wifine.py [--particles 5000] [--seed 0] [--walks N] [--scans N]
+                                [--parts floor5 floor6 multifloor] [--no-sparse] [--json]
 """
 
 from __future__ import annotations
@@ -51,25 +69,37 @@ from bench import uji
 from bench.common import emit, machine, parser
 from bench.real_uji import parse_filter_opts, walk_odometry
 
-DATA_DIR = Path(__file__).resolve().parent / "data" / "wifine_floor5"
+DATA_ROOT = Path(__file__).resolve().parent / "data"
+DATA_DIR = DATA_ROOT / "wifine_floor5"
+FLOOR_DIRS = {5: DATA_DIR, 6: DATA_ROOT / "wifine_floor6"}
+MULTI_DIR = DATA_ROOT / "wifine_floor6" / "multifloor"
+FLOOR_OF_ID = {1: 5, 2: 6}  # upstream floorID -> floor (the README)
+PARTS = ("floor5", "floor6", "multifloor")
+DENSITIES = ("third", "two_thirds")
 CELL_M = 2.0  # the protocol's map cell
 SKIP_SCANS = 5  # scored from the 6th scan of each walk on
 NOT_DETECTED_DBM = -100.0  # the dataset's marker
 KNN_MISSING_DBM = -105.0
 CHI2_2D_95 = 5.991464547107979  # 95 % quantile of chi-square with 2 degrees of freedom
-TARGET_MEAN_M = 1.3  # issue 9 §4
-TARGET_P95_M = 4.0
+TARGET_MEAN_M = 1.2  # issue 16 (issue 9 §4: 1.3 m, 4 m on floor 5)
+TARGET_P95_M = 3.5
+TARGET_SPARSE_MEAN_M = 2.0  # a third of the walks
+TARGET_FLOOR_CORRECT = 0.98
+TARGET_SWITCH_SCANS = 3
+TARGET_MULTI_RATIO = 1.1
 _STREAM_FILTER = 1
 _STREAM_ODOM = 2
 
 
 @dataclass(frozen=True, slots=True)
 class Walk:
-    """One CSV file: ``xy_m`` (S, 2) m, ``rss_dbm`` (S, A) dBm with NaN = not detected."""
+    """One CSV file: ``xy_m`` (S, 2) m, ``rss_dbm`` (S, A) dBm with NaN = not detected,
+    ``floor`` (S,) the floor of each scan (5 or 6; None when unknown)."""
 
     name: str
     xy_m: np.ndarray
     rss_dbm: np.ndarray
+    floor: np.ndarray | None = None
 
 
 def load_walk(path: Path) -> Walk:
@@ -81,11 +111,12 @@ def load_walk(path: Path) -> Walk:
     n_ap = header.index("num_visible_APs")
     rss = data[:, :n_ap].copy()
     rss[rss == NOT_DETECTED_DBM] = np.nan
-    return Walk(path.stem, data[:, [ix, iy]].copy(), rss)
+    floor = np.array([FLOOR_OF_ID[int(v)] for v in data[:, header.index("floorID")]])
+    return Walk(path.stem, data[:, [ix, iy]].copy(), rss, floor)
 
 
 def load(kind: str, data_dir: Path = DATA_DIR) -> list[Walk]:
-    """The ``train`` or ``test`` walks, in numeric file order."""
+    """The ``train`` or ``test`` walks (multifloor: ``test`` or ``val``), in file order."""
     files = sorted((data_dir / kind).glob("*.csv"), key=lambda p: int(p.stem.rsplit("_", 1)[-1]))
     return [load_walk(p) for p in files]
 
@@ -159,7 +190,8 @@ def run_walk(
     index: int,
     filter_opts: Mapping[str, Any],
 ) -> dict[str, Any]:
-    """One test walk: per scan error (m), inside-95 and converged flags; injections."""
+    """One test walk: per scan error (m), inside-95 and converged flags, reported floor
+    (-1 when the pose has none); injections."""
     from haskond.filter import ParticleFilter
 
     rng = np.random.default_rng(_seed(seed, index, _STREAM_ODOM))
@@ -169,6 +201,7 @@ def run_walk(
     )
     n = len(walk.xy_m)
     err, inside, conv = np.empty(n), np.zeros(n, bool), np.zeros(n, bool)
+    floor = np.full(n, -1, np.int64)
     injected_early = updates_early = 0
     for k in range(n):
         if k == SKIP_SCANS:
@@ -183,7 +216,10 @@ def run_walk(
         err[k] = math.hypot(pose.x - tx, pose.y - ty)
         inside[k] = _inside_95(pose, tx, ty)
         conv[k] = pose.converged
+        if pose.floor is not None:
+            floor[k] = pose.floor
     return {
+        "floors": floor,
         "errors": err,
         "inside": inside,
         "converged": conv,
@@ -199,29 +235,42 @@ def _stats(e: np.ndarray) -> dict[str, float | int]:
     return {k: v for k, v in uji.error_stats(e).items() if k not in ("max_m", "n")}
 
 
-def run(
-    n_particles: int = 5000,
-    seed: int = 0,
-    filter_opts: Mapping[str, Any] | None = None,
-    max_walks: int | None = None,
-    max_scans: int | None = None,
-    data_dir: Path = DATA_DIR,
-) -> dict[str, Any]:
-    """The whole benchmark; returns the ``--json`` object (errors in metres)."""
-    from haskond.radiomap import RadioMap
-
-    t0 = time.perf_counter()
-    opts = dict(filter_opts or {})
-    train, test = load("train", data_dir), load("test", data_dir)
+def _cut(walks: list[Walk], max_walks: int | None, max_scans: int | None) -> list[Walk]:
     if max_walks is not None:
-        test = test[:max_walks]
+        walks = walks[:max_walks]
     if max_scans is not None:
-        test = [Walk(w.name, w.xy_m[:max_scans], w.rss_dbm[:max_scans]) for w in test]
-    names = bssids(train[0].rss_dbm.shape[1])
-    pos, rss, cell = cell_samples(train)
-    radio_map = RadioMap.from_samples(pos, names, rss)
-    cell_pos, det, all_mean, keep = knn_maps(pos, rss, cell)
-    errs, inside, conv, knn_e, knn_all_e = [], [], [], [], []
+        walks = [
+            Walk(w.name, w.xy_m[:max_scans], w.rss_dbm[:max_scans], w.floor[:max_scans])
+            if w.floor is not None
+            else Walk(w.name, w.xy_m[:max_scans], w.rss_dbm[:max_scans])
+            for w in walks
+        ]
+    return walks
+
+
+def subset(train: Sequence[Walk], density: str) -> list[Walk]:
+    """The training walks of a sparse survey: ``third`` = walks 1, 4, 7, ... (``[::3]``);
+    ``two_thirds`` = all but walks 3, 6, 9, ...; ``full`` = all."""
+    if density == "third":
+        return list(train[::3])
+    if density == "two_thirds":
+        return [w for i, w in enumerate(train) if i % 3 != 2]
+    if density == "full":
+        return list(train)
+    raise ValueError(f"unknown density {density!r}")
+
+
+def run_filter(
+    radio_map: Any,
+    test: Sequence[Walk],
+    names: Sequence[str],
+    n_particles: int,
+    seed: int,
+    opts: Mapping[str, Any],
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """Every test walk through a fresh filter: (``filter`` figures, ``filter_detail``, raw
+    per-walk results with the scored errors, floors and truth floors)."""
+    errs, inside, conv, raws = [], [], [], []
     injected = updates = injected_late = updates_late = 0
     radius_m = None
     for w_i, walk in enumerate(test):
@@ -234,12 +283,7 @@ def run(
         conv.append(r["converged"][SKIP_SCANS:])
         injected += r["injected"]
         updates += r["updates"]
-        scans = walk.rss_dbm[SKIP_SCANS:, keep]
-        truth = walk.xy_m[SKIP_SCANS:]
-        for out, fp in ((knn_e, det), (knn_all_e, all_mean)):
-            if len(scans):
-                est = uji.knn_locate(cell_pos, fp, scans, k=3, missing_dbm=KNN_MISSING_DBM)
-                out.append(np.hypot(*(est - truth).T))
+        raws.append(r)
     e = np.concatenate(errs)
     c = np.concatenate(conv)
     filt: dict[str, Any] = {
@@ -250,64 +294,261 @@ def run(
     }
     detail = {
         "n": int(e.size),
-        "converged_p95_m": float(np.percentile(e[c], 95)) if c.any() else None,
+        "converged_p95_m": float(np.percentile(e, 95)) if c.any() else None,
         "converged_radius_m": radius_m,
         "injected_per_scan_after_5": injected_late / max(updates_late, 1),
     }
-    return {
-        "floor5": {
-            "map": {"landmarks": radio_map.n_landmarks, "aps": radio_map.n_aps},
-            "filter": filt,
-            "filter_detail": detail,
-            "knn": _stats(np.concatenate(knn_e)),
-            "knn_all_scans": _stats(np.concatenate(knn_all_e)),
-            "time_s": round(time.perf_counter() - t0, 3),
-        },
-        "params": {
-            "particles": n_particles,
-            "seed": seed,
-            "filter_opts": opts,
-            "walks": len(test),
-            "skip_scans": SKIP_SCANS,
-            "cell_m": CELL_M,
-            "dataset": "WiFine floor 5 (IS2AI/WiFine 53b4b72): map = 15 train walks, 20 test",
-        },
-        "machine": machine(),
+    return filt, detail, {"walks": raws, "errors": e}
+
+
+def run_floor(
+    floor: int,
+    n_particles: int,
+    seed: int,
+    opts: Mapping[str, Any],
+    max_walks: int | None,
+    max_scans: int | None,
+    sparse: bool,
+    data_dir: Path | None = None,
+) -> tuple[dict[str, Any], np.ndarray]:
+    """One floor: the full survey's filter and baselines, and its sparse surveys.
+    Returns the ``floor<F>`` object and the full survey's scored filter errors (m)."""
+    from haskond.radiomap import RadioMap
+
+    t0 = time.perf_counter()
+    d = data_dir or FLOOR_DIRS[floor]
+    train, test = load("train", d), _cut(load("test", d), max_walks, max_scans)
+    names = bssids(train[0].rss_dbm.shape[1])
+    pos, rss, cell = cell_samples(train)
+    radio_map = RadioMap.from_samples(pos, names, rss)
+    cell_pos, det, all_mean, keep = knn_maps(pos, rss, cell)
+    filt, detail, raw = run_filter(radio_map, test, names, n_particles, seed, opts)
+    knn_e, knn_all_e = [], []
+    for walk in test:
+        scans = walk.rss_dbm[SKIP_SCANS:, keep]
+        truth = walk.xy_m[SKIP_SCANS:]
+        for out, fp in ((knn_e, det), (knn_all_e, all_mean)):
+            if len(scans):
+                est = uji.knn_locate(cell_pos, fp, scans, k=3, missing_dbm=KNN_MISSING_DBM)
+                out.append(np.hypot(*(est - truth).T))
+    result: dict[str, Any] = {
+        "map": {"landmarks": radio_map.n_landmarks, "aps": radio_map.n_aps},
+        "filter": filt,
+        "filter_detail": detail,
+        "knn": _stats(np.concatenate(knn_e)),
+        "knn_all_scans": _stats(np.concatenate(knn_all_e)),
     }
+    if sparse:
+        result["sparse"] = {}
+        for density in DENSITIES:
+            part = subset(train, density)
+            p_pos, p_rss, _ = cell_samples(part)
+            p_map = RadioMap.from_samples(p_pos, names, p_rss)
+            p_filt, p_detail, _ = run_filter(p_map, test, names, n_particles, seed, opts)
+            result["sparse"][density] = {
+                "map": {
+                    "walks": len(part),
+                    "landmarks": p_map.n_landmarks,
+                    "aps": p_map.n_aps,
+                },
+                "filter": p_filt,
+                "filter_detail": p_detail,
+            }
+    result["time_s"] = round(time.perf_counter() - t0, 3)
+    return result, raw["errors"]
 
 
-def _text(result: Mapping[str, Any]) -> str:
-    f = result["floor5"]
-    p = result["params"]
+def two_floor_map(floors: Sequence[int] = (5, 6)) -> tuple[Any, list[str]]:
+    """The building's map: each floor's training walks binned as on one floor, one map
+    with a ``floor`` per landmark (no transition areas declared)."""
+    from haskond.radiomap import RadioMap
+
+    pos_l, rss_l, floor_l = [], [], []
+    names: list[str] = []
+    for f in floors:
+        train = load("train", FLOOR_DIRS[f])
+        names = bssids(train[0].rss_dbm.shape[1])
+        pos, rss, _ = cell_samples(train)
+        pos_l.append(pos)
+        rss_l.append(rss)
+        floor_l.append(np.full(len(pos), f))
+    radio_map = RadioMap.from_samples(
+        np.concatenate(pos_l), names, np.concatenate(rss_l), floors=np.concatenate(floor_l)
+    )
+    return radio_map, names
+
+
+def switch_delays(reported: np.ndarray, truth: np.ndarray) -> list[int]:
+    """Per floor change of ``truth`` (the first scan on the new floor): scans until
+    ``reported`` is right (0: right at once); the rest of the walk + 1 when never."""
+    out = []
+    for k in np.flatnonzero(np.diff(truth) != 0) + 1:
+        nxt = np.flatnonzero(np.diff(truth[k:]) != 0)
+        end = len(truth) if nxt.size == 0 else k + int(nxt[0]) + 1
+        ok = np.flatnonzero(reported[k:end] == truth[k])
+        out.append(int(ok[0]) if ok.size else end - k + 1)
+    return out
+
+
+def run_multifloor(
+    n_particles: int,
+    seed: int,
+    opts: Mapping[str, Any],
+    max_walks: int | None,
+    max_scans: int | None,
+) -> dict[str, Any]:
+    """The lift rides on the two-floor map: the ``multifloor`` object (without
+    ``single_floor_mean_m``)."""
+    t0 = time.perf_counter()
+    radio_map, names = two_floor_map()
+    out: dict[str, Any] = {
+        "map": {
+            "landmarks": radio_map.n_landmarks,
+            "aps": radio_map.n_aps,
+            "floors": list(radio_map.floor_ids),
+        }
+    }
+    for kind in ("test", "val"):
+        walks = _cut(load(kind, MULTI_DIR), max_walks, max_scans)
+        filt, detail, raw = run_filter(radio_map, walks, names, n_particles, seed, opts)
+        right, delays = [], []
+        per_walk = {}
+        for walk, r in zip(walks, raw["walks"], strict=True):
+            assert walk.floor is not None
+            right.append(r["floors"][SKIP_SCANS:] == walk.floor[SKIP_SCANS:])
+            d = switch_delays(r["floors"], walk.floor)
+            delays += d
+            per_walk[walk.name] = {
+                "floor_correct": float(right[-1].mean()) if right[-1].size else None,
+                "switch_delays": d,
+            }
+        filt["floor_correct"] = float(np.concatenate(right).mean())
+        filt["switch_delay_scans_max"] = max(delays) if delays else None
+        detail["switches"] = len(delays)
+        detail["walks"] = per_walk
+        block = {"filter": filt, "filter_detail": detail}
+        if kind == "test":
+            out.update(block)
+        else:
+            out["val"] = block
+    out["time_s"] = round(time.perf_counter() - t0, 3)
+    return out
+
+
+def run(
+    n_particles: int = 5000,
+    seed: int = 0,
+    filter_opts: Mapping[str, Any] | None = None,
+    max_walks: int | None = None,
+    max_scans: int | None = None,
+    data_dir: Path = DATA_DIR,
+    parts: Sequence[str] = PARTS,
+    sparse: bool = True,
+) -> dict[str, Any]:
+    """The benchmark's ``parts``; returns the ``--json`` object (errors in metres)."""
+    opts = dict(filter_opts or {})
+    unknown = sorted(set(parts) - set(PARTS))
+    if unknown:
+        raise ValueError(f"unknown part(s) {unknown}; choose from {list(PARTS)}")
+    result: dict[str, Any] = {}
+    single: list[np.ndarray] = []
+    for floor in (5, 6):
+        if f"floor{floor}" in parts:
+            d = data_dir if floor == 5 else None
+            block, errors = run_floor(
+                floor, n_particles, seed, opts, max_walks, max_scans, sparse, d
+            )
+            result[f"floor{floor}"] = block
+            single.append(errors)
+    if "multifloor" in parts:
+        multi = run_multifloor(n_particles, seed, opts, max_walks, max_scans)
+        both = len(single) == 2
+        multi["single_floor_mean_m"] = float(np.concatenate(single).mean()) if both else None
+        result["multifloor"] = multi
+    result["params"] = {
+        "particles": n_particles,
+        "seed": seed,
+        "filter_opts": opts,
+        "walks": max_walks,
+        "scans": max_scans,
+        "parts": list(parts),
+        "skip_scans": SKIP_SCANS,
+        "cell_m": CELL_M,
+        "dataset": "WiFine floors 5 and 6 (IS2AI/WiFine 53b4b72): map = 15 train walks "
+        "per floor, 20 test walks per floor; 6 test + 6 val walks between floors 5 and 6",
+    }
+    result["machine"] = machine()
+    return result
+
+
+def _floor_text(name: str, f: Mapping[str, Any]) -> list[str]:
     lines = [
-        f"WiFine floor 5: {f['map']['landmarks']} landmarks, {f['map']['aps']} APs; "
-        f"{p['walks']} walks, {p['particles']} particles, seed {p['seed']}, "
-        f"options {p['filter_opts'] or '{}'}; scored from scan {p['skip_scans'] + 1}",
-        f"{'method':<15}{'mean_m':>8}{'median_m':>10}{'p95_m':>8}{'n':>6}",
+        f"WiFine {name}: {f['map']['landmarks']} landmarks, {f['map']['aps']} APs",
+        f"{'method':<22}{'mean_m':>8}{'median_m':>10}{'p95_m':>8}{'n':>6}",
     ]
     n = f["filter_detail"]["n"]
-    for name, key in (("filter", "filter"), ("3-NN", "knn"), ("3-NN all scans", "knn_all_scans")):
-        s = f[key]
-        lines.append(f"{name:<15}{s['mean_m']:>8.3f}{s['median_m']:>10.3f}{s['p95_m']:>8.3f}{n:>6}")
+    rows = [("filter", f["filter"]), ("3-NN", f["knn"]), ("3-NN all scans", f["knn_all_scans"])]
+    for density, block in f.get("sparse", {}).items():
+        rows.append((f"filter, {density} ({block['map']['walks']} walks)", block["filter"]))
+    for label, s in rows:
+        lines.append(
+            f"{label:<22}{s['mean_m']:>8.3f}{s['median_m']:>10.3f}{s['p95_m']:>8.3f}{n:>6}"
+        )
     fl, d = f["filter"], f["filter_detail"]
     p95c = "-" if d["converged_p95_m"] is None else f"{d['converged_p95_m']:.2f} m"
     lines.append(
         f"filter: inside 95% ellipse {fl['inside_95_ellipse']:.3f}; converged "
         f"{fl['converged_fraction']:.3f} (p95 error when converged {p95c}, promised "
         f"{d['converged_radius_m'] or 0.0:.2f} m); injected/scan {fl['injected_per_scan']:.1f} "
-        f"({d['injected_per_scan_after_5']:.1f} from scan {p['skip_scans'] + 1}); "
-        f"targets mean <= {TARGET_MEAN_M} m, p95 <= {TARGET_P95_M} m"
+        f"({d['injected_per_scan_after_5']:.1f} from scan {SKIP_SCANS + 1})"
     )
+    for density, block in f.get("sparse", {}).items():
+        lines.append(
+            f"filter, {density}: inside 95% ellipse {block['filter']['inside_95_ellipse']:.3f}"
+        )
+    return lines
+
+
+def _text(result: Mapping[str, Any]) -> str:
+    p = result["params"]
+    lines = [
+        f"{p['particles']} particles, seed {p['seed']}, options {p['filter_opts'] or '{}'}; "
+        f"scored from scan {p['skip_scans'] + 1}; targets: mean <= {TARGET_MEAN_M} m, "
+        f"p95 <= {TARGET_P95_M} m (a third of the walks: mean <= {TARGET_SPARSE_MEAN_M} m)"
+    ]
+    for name in ("floor5", "floor6"):
+        if name in result:
+            lines += _floor_text(name.replace("floor", "floor "), result[name])
+    m = result.get("multifloor")
+    if m is not None:
+        single = m["single_floor_mean_m"]
+        ref = "-" if single is None else f"{single:.3f} m"
+        lines.append(f"WiFine lift rides, floors {m['map']['floors']}: {m['map']['landmarks']} "
+                     f"landmarks; single-floor mean {ref}")  # fmt: skip
+        for label, block in (("test", m), ("val", m["val"])):
+            s = block["filter"]
+            lines.append(
+                f"{label}: mean {s['mean_m']:.3f} m, median {s['median_m']:.3f} m, p95 "
+                f"{s['p95_m']:.3f} m (n {block['filter_detail']['n']}); floor correct "
+                f"{s['floor_correct']:.3f}; switch delay max {s['switch_delay_scans_max']} "
+                f"scans over {block['filter_detail']['switches']} changes"
+            )
+        lines.append(
+            f"targets: floor correct >= {TARGET_FLOOR_CORRECT}, switch within "
+            f"{TARGET_SWITCH_SCANS} scans, mean <= {TARGET_MULTI_RATIO} x single-floor"
+        )
     return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Command-line entry point."""
-    ap = parser("Particle filter vs single-scan 3-NN on WiFine floor 5 (walked trajectories).")
+    ap = parser("Particle filter vs single-scan 3-NN on WiFine floors 5 and 6, and lift rides.")
     ap.add_argument("--particles", type=int, default=5000, help="particles per filter")
     ap.add_argument("--seed", type=int, default=0, help="seed of filters and odometry noise")
     ap.add_argument("--walks", type=int, default=None, help="only the first N test walks")
     ap.add_argument("--scans", type=int, default=None, help="only the first N scans of each")
+    ap.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS), help="what to run")
+    ap.add_argument("--no-sparse", action="store_true", help="skip the sparse surveys")
     ap.add_argument(
         "--filter-opt", action="append", default=[], metavar="KEY=VALUE",
         help="keyword option for ParticleFilter (repeatable)",
@@ -317,7 +558,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         opts = parse_filter_opts(args.filter_opt)
     except ValueError as err:
         ap.error(str(err))
-    result = run(args.particles, args.seed, opts, args.walks, args.scans)
+    result = run(
+        args.particles, args.seed, opts, args.walks, args.scans,
+        parts=args.parts, sparse=not args.no_sparse,
+    )  # fmt: skip
     emit(result, args.json, _text(result))
 
 

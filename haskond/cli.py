@@ -406,7 +406,12 @@ def _add_map_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         metavar="K",
         help="drop landmarks with fewer than K scans (default 1: keep all)",
     )
-    b.add_argument("--floor", type=int, metavar="F", help="only scans on this floor")
+    b.add_argument(
+        "--floor",
+        type=int,
+        metavar="F",
+        help="only scans on this floor (default: every floor of the map, one map with floors)",
+    )
     b.add_argument("--map", dest="map_id", metavar="ID", help="only scans with this map id")
     b.add_argument("--out", required=True, metavar="FILE", help="radio map JSON to write")
     b.set_defaults(func=_cmd_map_build)
@@ -598,6 +603,7 @@ def _format_pose(msg: dict[str, Any]) -> str:
         f"{msg.get('robot')} {when} x={msg.get('x', 0.0):.2f} y={msg.get('y', 0.0):.2f} m "
         f"theta={msg.get('theta', 0.0):.2f} rad sigma={sigma:.2f} m {state} "
         f"ess={msg.get('ess', 0.0):.0f} scan_age={msg.get('scan_age_s')} s"
+        + (f" floor={msg['floor']}" if msg.get("floor") is not None else "")
     )
 
 

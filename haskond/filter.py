@@ -15,6 +15,14 @@ landmark by much more than a correct belief does, the mean of the strongest clus
 point estimate, and a covariance calibrated for real floors (``cov_spread_factor``,
 ``cov_map_factor``).
 
+Floors (``docs/filter.md``): on a map with more than one floor each particle also carries a
+floor (an index into ``radio_map.floor_ids``, a fixed buffer); it is scored against its own
+floor's landmarks (:class:`haskond.measurement.FloorMeasurementModel`); once per scan, before
+scoring, a particle changes floor with a small probability (inside the map's declared
+transition areas when it has any, anywhere otherwise), so the scans decide the floor; the
+estimate is on the weight-majority floor, from that floor's particles. On a map without
+floors none of this exists: the code path, the random draws and the results are as before.
+
 Stages, each owning its buffers: :class:`haskond.motion.MotionModel` (predict),
 :class:`haskond.measurement.MeasurementModel` (score), :class:`haskond.resample.Resampler`,
 :class:`haskond.recovery.Recovery` (recover), :class:`haskond.estimate.Estimator`.
@@ -31,7 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from haskond.estimate import Estimator
-from haskond.measurement import MeasurementModel, MeasurementOptions
+from haskond.measurement import FloorMeasurementModel, MeasurementModel, MeasurementOptions
 from haskond.motion import MotionModel, wrap_inplace
 from haskond.pose import Pose
 from haskond.radiomap import RadioMap
@@ -100,6 +108,10 @@ class FilterOptions:
             has moved ``converged_heading_after_m`` since the last reset (a moving robot's
             heading matters and can be known), also a concentrated heading there: mean
             resultant length at least ``converged_heading_r`` (0.9: about 26 degrees).
+        floor_switch_p: on a map with floors that declares no transition area, the
+            probability per scan that a particle moves to another floor (anywhere).
+        floor_transition_p: on a map that declares transition areas, that probability for
+            a particle inside one (on one of its two floors); 0 elsewhere.
     """
 
     resampling: Literal["systematic", "multinomial"] = "systematic"
@@ -129,6 +141,8 @@ class FilterOptions:
     converged_support: float = 0.9
     converged_heading_after_m: float = 0.5
     converged_heading_r: float = 0.9
+    floor_switch_p: float = 0.01
+    floor_transition_p: float = 0.25
 
     @classmethod
     def paper(cls) -> FilterOptions:
@@ -223,11 +237,18 @@ class ParticleFilter:
             raise ValueError("cov_map_factor must be >= 0")
         if fo.cov_still_scans < 1:
             raise ValueError("cov_still_scans must be >= 1")
+        if not (0.0 <= fo.floor_switch_p <= 1.0 and 0.0 <= fo.floor_transition_p <= 1.0):
+            raise ValueError("floor_switch_p and floor_transition_p must be in [0, 1]")
         self.map = radio_map
         self.n = n
         self.stats = FilterStats()
         self._rng = np.random.default_rng(seed)
-        self.model = MeasurementModel(radio_map, n, self.measurement_options)
+        multi = radio_map.n_floors > 1
+        self.model: MeasurementModel | FloorMeasurementModel = (
+            FloorMeasurementModel(radio_map, n, self.measurement_options)
+            if multi
+            else MeasurementModel(radio_map, n, self.measurement_options)
+        )
         x0, y0, x1, y1 = radio_map.bounds
         # float32 rounding must not put a particle beyond the bounds
         lo = np.array([[x0], [y0]], F32)
@@ -270,6 +291,9 @@ class ParticleFilter:
             slow_rate=fo.recovery_slow_rate,
             gap_floor=fo.recovery_gap_floor,
             prior_scans=fo.recovery_prior_scans,
+            probe_floor=self.model.probe_floors
+            if isinstance(self.model, FloorMeasurementModel)
+            else None,
         )
         self.converged_radius_m = (
             fo.converged_radius_spacings * spacing_m
@@ -297,6 +321,9 @@ class ParticleFilter:
         self._still_m = 0.0
         self._still_scans = 0
         self._still_after_m = 0.5 * spacing_m
+        # the floor of a one-floor map with floors; a map without floors: None
+        self._only_floor = radio_map.floor_ids[0] if len(radio_map.floor_ids) == 1 else None
+        self._floors: _Floors | None = _Floors(radio_map, n) if multi else None
         self.reset_uniform()
 
     # -- state access -----------------------------------------------------------------------
@@ -308,6 +335,13 @@ class ParticleFilter:
         v = self._buf[:3].T.view()
         v.flags.writeable = False
         return v
+
+    @property
+    def particle_floors(self) -> NDArray[np.int64] | None:
+        """``(N,)`` floor of each particle (the map's floor numbers; allocates), or None on
+        a map with fewer than two floors."""
+        f = self._floors
+        return None if f is None else f.ids[f.index]
 
     @property
     def weights(self) -> NDArray[np.float32]:
@@ -339,10 +373,22 @@ class ParticleFilter:
         s[1] += F32(y0)
         s[2] *= F32(TWO_PI)
         s[2] -= F32(math.pi)
+        if self._floors is not None:
+            self._floors.spread(self._rng)
         self._after_reset()
 
-    def reset_gaussian(self, x_m: float, y_m: float, theta_rad: float, cov: ArrayLike) -> None:
+    def reset_gaussian(
+        self,
+        x_m: float,
+        y_m: float,
+        theta_rad: float,
+        cov: ArrayLike,
+        floor: int | None = None,
+    ) -> None:
         """Particles drawn around a pose with a 3 x 3 covariance (m^2, rad^2); equal weights.
+
+        On a map with floors, all on ``floor`` (ValueError for a floor the map lacks), or
+        spread uniformly over the floors when it is None.
 
         ``cov`` is a pose covariance in the sense :meth:`estimate` reports one (the
         particles' x-y spread x ``cov_spread_factor`` plus the map term ``cov_map_factor`` x
@@ -367,6 +413,11 @@ class ParticleFilter:
         self._buf[1] = y_m + draws[1]
         self._buf[2] = theta_rad + draws[2]
         wrap_inplace(self._buf[2], self._tmp)
+        if self._floors is not None:
+            if floor is None:
+                self._floors.spread(self._rng)
+            else:
+                self._floors.put_all(floor)
         self._after_reset()
 
     def _after_reset(self) -> None:
@@ -445,7 +496,11 @@ class ParticleFilter:
         if self._units_stale:
             model.units_of(self._buf[:2])
             self._units_stale = False
-        ll_all = model.loglik(k, self._ll)
+        if self._floors is not None and isinstance(model, FloorMeasurementModel):
+            self._floors.switch(self._buf, self._rng, self.options)
+            ll_all = model.loglik(k, self._ll, self._floors.index)
+        else:
+            ll_all = model.loglik(k, self._ll)
         ll = ll_all[: self.n]
         w = self._w
         peak = float(np.maximum.reduce(ll))
@@ -520,9 +575,15 @@ class ParticleFilter:
         anc = self._resampler.draw(self._w, self._rng)
         self._buf[:3].take(anc, axis=1, out=self._spare[:3], mode="clip")
         self._buf, self._spare = self._spare, self._buf
+        floors = self._floors
+        if floors is not None:
+            floors.take(anc)
         if inject:
             self.stats.injected += inject
-            self.recovery.inject(self._buf, inject, self._rng)
+            if floors is None:
+                self.recovery.inject(self._buf, inject, self._rng)
+            else:
+                self.recovery.inject(self._buf, inject, self._rng, floor=floors.index)
             self._clamp()
         self._w.fill(1.0 / self.n)
         self._uniform = True
@@ -532,7 +593,116 @@ class ParticleFilter:
 
     def estimate(self) -> Pose:
         """The point estimate with the whole set's 3 x 3 covariance (1-sigma squared):
-        :meth:`haskond.estimate.Estimator.estimate`."""
-        return self.estimator.estimate(
-            self._buf, self._w, self.ess, self._travel_m, self._still_scans
+        :meth:`haskond.estimate.Estimator.estimate`. On a map with floors, ``floor`` is the
+        floor holding most of the weight, and the pose and covariance are those of that
+        floor's particles (``ess`` stays the whole set's)."""
+        floors = self._floors
+        if floors is None:
+            pose = self.estimator.estimate(
+                self._buf, self._w, self.ess, self._travel_m, self._still_scans
+            )
+            return pose if self._only_floor is None else replace(pose, floor=self._only_floor)
+        best, w_best = floors.majority(self._w)
+        pose = self.estimator.estimate(
+            self._buf, w_best, self.ess, self._travel_m, self._still_scans
         )
+        return replace(pose, floor=int(floors.ids[best]))
+
+
+class _Floors:
+    """The particles' floors on a map with several: an index per particle into
+    ``radio_map.floor_ids`` and the floor-switch move. Buffers allocated here."""
+
+    def __init__(self, radio_map: RadioMap, n: int) -> None:
+        self.ids = np.array(radio_map.floor_ids, dtype=np.int64)
+        self.f = len(self.ids)
+        self.n = n
+        self.index = np.zeros(n, np.intp)
+        self._spare = np.zeros(n, np.intp)
+        self._new = np.zeros(n, np.intp)
+        self._u = np.empty(n, F32)
+        self._d2 = np.empty(n, F32)
+        self._t = np.empty(n, F32)
+        self._sw = np.empty(n, bool)
+        self._on = np.empty(n, bool)
+        self._src = np.empty(n, bool)
+        self._wf = np.empty(n, F32)
+        pos = {int(f): i for i, f in enumerate(self.ids)}
+        # (index a, index b, x, y, radius^2) per declared transition area
+        self.transitions = [
+            (pos[t.floor_a], pos[t.floor_b], t.x_m, t.y_m, t.radius_m**2)
+            for t in radio_map.transitions
+        ]
+
+    def spread(self, rng: np.random.Generator) -> None:
+        """Every particle on a uniformly drawn floor (a global reset)."""
+        self.index[:] = rng.integers(0, self.f, size=self.n)
+
+    def put_all(self, floor: int) -> None:
+        """Every particle on ``floor`` (a floor number of the map)."""
+        hit = np.flatnonzero(self.ids == int(floor))
+        if hit.size == 0:
+            raise ValueError(f"the map has no floor {floor} (floors {self.ids.tolist()})")
+        self.index.fill(int(hit[0]))
+
+    def take(self, ancestors: NDArray[np.intp]) -> None:
+        """The resampled particles' floors (``ancestors`` as in the state's resampling)."""
+        self.index.take(ancestors, out=self._spare, mode="clip")
+        self.index, self._spare = self._spare, self.index
+
+    def switch(
+        self, state: NDArray[np.float32], rng: np.random.Generator, o: FilterOptions
+    ) -> None:
+        """The floor-switch move, once per scan: with no declared transition area a
+        particle moves to another floor (uniform among them) with ``floor_switch_p``;
+        with areas, a particle inside one on one of its floors moves to the other with
+        ``floor_transition_p``."""
+        u, sw, idx = self._u, self._sw, self.index
+        rng.random(out=u, dtype=F32)
+        if not self.transitions:
+            p = o.floor_switch_p
+            if p <= 0.0:
+                return
+            np.less(u, F32(p), out=sw)
+            # for a switching particle u / p is uniform in [0, 1): the step to its new floor
+            np.multiply(u, F32((self.f - 1) / p), out=u)
+            new = self._new
+            np.copyto(new, u, casting="unsafe")
+            np.minimum(new, self.f - 2, out=new)
+            new += 1
+            new += idx
+            np.remainder(new, self.f, out=new)
+            np.copyto(idx, new, where=sw)
+            return
+        p = F32(o.floor_transition_p)
+        np.less(u, p, out=sw)
+        new, d2, t, on = self._new, self._d2, self._t, self._on
+        np.copyto(new, idx)
+        for a, b, x, y, r2 in self.transitions:
+            np.subtract(state[0], F32(x), out=d2)
+            np.multiply(d2, d2, out=d2)
+            np.subtract(state[1], F32(y), out=t)
+            np.multiply(t, t, out=t)
+            np.add(d2, t, out=d2)
+            np.less_equal(d2, F32(r2), out=on)
+            np.logical_and(on, sw, out=on)
+            mask = self._src
+            for src, dst in ((a, b), (b, a)):
+                np.equal(idx, src, out=mask)
+                np.logical_and(mask, on, out=mask)
+                np.copyto(new, dst, where=mask)
+        np.copyto(idx, new)
+
+    def majority(self, w: NDArray[np.float32]) -> tuple[int, NDArray[np.float32]]:
+        """The floor index holding most of the weight ``w`` and ``w`` masked to it."""
+        on, wf = self._on, self._wf
+        best, best_w = 0, -1.0
+        for i in range(self.f):
+            np.equal(self.index, i, out=on)
+            np.multiply(w, on, out=wf)
+            total = float(np.add.reduce(wf))
+            if total > best_w:
+                best, best_w = i, total
+        np.equal(self.index, best, out=on)
+        np.multiply(w, on, out=wf)
+        return best, wf

@@ -4,7 +4,8 @@
 a :class:`~haskond.radiomap.RadioMap`; :mod:`haskond.mapstore` runs the pipeline. Document
 schema and the rules: ``docs/map-building.md``.
 
-One stored document is one scan at one place. Documents that carry a well-formed ``pos``
+One stored document is one scan at one place; a map id is a site (a building), whose
+floors all go into one map unless a floor is asked for. Documents that carry a well-formed ``pos``
 (numeric ``x``, ``y``, ``floor``, a string ``map``) are grouped into landmarks, one per
 distinct position; per landmark and AP the pipeline computes the mean, the population
 standard deviation (ddof 0, as :meth:`RadioMap.from_samples`) and the number of scans that
@@ -218,12 +219,14 @@ def _num(row: Mapping[str, Any], key: str) -> float:
 
 
 def rows_to_map(rows: Iterable[Mapping[str, Any]], query: MapQuery, **map_kwargs: Any) -> MapBuild:
-    """Turn the pipeline's output rows into a radio map (landmarks sorted by x, then y;
-    BSSIDs sorted).
+    """Turn the pipeline's output rows into a radio map (landmarks sorted by floor, then
+    x, then y; BSSIDs sorted). Messages on several floors of one map (no ``floor`` in the
+    query) give one map with a ``floor`` per landmark; on one floor, a map without floors.
 
     Raises:
-        RadioMapError: no positioned message; messages on more than one (map, floor) when
-        the query names neither; no landmark with ``min_samples`` scans; a malformed row.
+        RadioMapError: no positioned message; messages on more than one map when the query
+        names none; a floor that is not a whole number; no landmark with ``min_samples``
+        scans; a malformed row.
     """
     scans: dict[tuple[str, float, float, float], int] = {}
     cells: dict[tuple[tuple[str, float, float, float], str], tuple[float, float, int]] = {}
@@ -253,18 +256,21 @@ def rows_to_map(rows: Iterable[Mapping[str, Any]], query: MapQuery, **map_kwargs
         reads += int(_num(row, "reads"))
     if not scans:
         raise RadioMapError("no positioned message matches (messages without 'pos' are ignored)")
-    places = sorted({(w[0], w[1]) for w in scans})
-    if len(places) > 1:
+    sites = sorted({w[0] for w in scans})
+    if len(sites) > 1:
         listed = ", ".join(
-            f"map {m!r} floor {f:g} ({sum(n for w, n in scans.items() if w[:2] == (m, f))} scans)"
-            for m, f in places
+            f"map {m!r} ({sum(n for w, n in scans.items() if w[0] == m)} scans)" for m in sites
         )
         raise RadioMapError(
-            f"the positioned messages lie on {len(places)} floors/maps: {listed}; "
-            "choose one (--floor, --map)"
+            f"the positioned messages lie on {len(sites)} maps: {listed}; choose one (--map)"
         )
+    floor_values = sorted({w[1] for w in scans})
+    odd = [f for f in floor_values if f != round(f)]
+    if odd:
+        raise RadioMapError(f"floor {odd[0]:g} is not a whole number")
+    several = len(floor_values) > 1  # a building: one map with a floor per landmark
     kept = sorted(
-        (w for w, n in scans.items() if n >= query.min_samples), key=lambda w: (w[2], w[3])
+        (w for w, n in scans.items() if n >= query.min_samples), key=lambda w: (w[1], w[2], w[3])
     )
     dropped = [w for w in scans if scans[w] < query.min_samples]
     if not kept:
@@ -291,8 +297,16 @@ def rows_to_map(rows: Iterable[Mapping[str, Any]], query: MapQuery, **map_kwargs
         used_reads += count
     positions = np.array([(w[2], w[3]) for w in kept], dtype=np.float64)
     n_scans = np.array([scans[w] for w in kept], dtype=np.int64)
+    floors = np.array([int(w[1]) for w in kept], dtype=np.int64) if several else None
     radio_map = RadioMap(
-        positions, bssids, mean_a, std=std_a, count=count_a, n_scans=n_scans, **map_kwargs
+        positions,
+        bssids,
+        mean_a,
+        std=std_a,
+        count=count_a,
+        n_scans=n_scans,
+        floors=floors,
+        **map_kwargs,
     )
     total_count = sum(c for (_, _, c) in cells.values())
     stats = BuildStats(

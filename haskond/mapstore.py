@@ -49,8 +49,9 @@ def build_radio_map(
     Raises:
         MapStoreError: MongoDB unreachable, or the query failed (the message names the
             server without its password).
-        RadioMapError: no positioned message matches, several floors/maps without a
-            filter, no landmark with ``min_samples`` scans.
+        RadioMapError: no positioned message matches, several maps without ``map_id``,
+            no landmark with ``min_samples`` scans. Several floors of one map without
+            ``floor`` give one map with floors.
     """
     query = MapQuery(floor=floor, map_id=map_id, since=since, min_samples=min_samples)
     where = f"{redact_uri(uri)} {db}.{collection}"

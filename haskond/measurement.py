@@ -477,3 +477,57 @@ def _matern12(d: NDArray[np.float64], length_m: float) -> NDArray[np.float64]:
 
 
 _KERNELS = {"matern12": _matern12, "matern32": _matern32}
+
+
+class FloorMeasurementModel:
+    """Scores scans on a map with several floors: one :class:`MeasurementModel` per floor
+    (its landmarks only, the map's bounds and AP columns), each particle scored by its own
+    floor's model. The probes are every floor's probes, floor by floor.
+
+    Same use as :class:`MeasurementModel`, except that :meth:`loglik` also takes the
+    particles' floor indexes (``0 .. F-1`` into ``floor_ids``). Costs F single-floor models;
+    no allocation per call.
+    """
+
+    def __init__(self, radio_map: RadioMap, n_particles: int, options: MeasurementOptions) -> None:
+        self.map = radio_map
+        self.options = options
+        self.n = n = int(n_particles)
+        self.floor_ids = radio_map.floor_ids
+        self.models = [MeasurementModel(radio_map.floor_map(f), n, options) for f in self.floor_ids]
+        rows = [radio_map.floor_landmarks(f) for f in self.floor_ids]
+        self.probe_landmarks = np.concatenate(
+            [r[m.probe_landmarks] for r, m in zip(rows, self.models, strict=True)]
+        ).astype(np.intp)
+        self.probe_floors = np.concatenate(
+            [np.full(m.n_probes, i, np.intp) for i, m in enumerate(self.models)]
+        )
+        self.n_probes = int(self.probe_landmarks.shape[0])
+        self._outs = [np.empty(n + m.n_probes, F32) for m in self.models]
+        self._mask = np.empty(n, bool)
+
+    def units_of(self, xy: NDArray[np.float32]) -> None:
+        """Every floor model's units for positions ``xy`` ``(2, N)`` metres."""
+        for m in self.models:
+            m.units_of(xy)
+
+    def set_scan_all(self, aps: list[int], rss_dbm: list[float]) -> None:
+        """The scan for every floor (the floors share the AP columns)."""
+        for m in self.models:
+            m.set_scan_all(aps, rss_dbm)
+
+    def temper_for(self, k: int) -> float:
+        """The tempering exponent (the same on every floor)."""
+        return self.models[0].temper_for(k)
+
+    def loglik(self, k: int, out: NDArray[F32], floor_index: NDArray[np.intp]) -> NDArray[F32]:
+        """Tempered log-likelihood of the scan for each particle on its floor
+        (``floor_index``, ``(N,)``), then each probe on its own floor, into ``out``."""
+        n, off = self.n, self.n
+        for i, m in enumerate(self.models):
+            o = m.loglik(k, self._outs[i])
+            np.equal(floor_index, i, out=self._mask)
+            np.copyto(out[:n], o[:n], where=self._mask)
+            out[off : off + m.n_probes] = o[n:]
+            off += m.n_probes
+        return out

@@ -55,13 +55,14 @@ def pose_message(
     matched_aps: int,
     source: Literal["filter", "odometry"] = "filter",
 ) -> dict[str, Any]:
-    """The ``rfkon/<robot>/pose`` object (DESIGN.md fields first, then extras).
+    """The ``rfkon/<robot>/pose`` object (DESIGN.md fields first, then extras; ``floor``
+    only on a map with floors).
 
     ``source`` "filter": the filter's estimate after a scan update or a prediction;
     "odometry": that estimate moved on by the odometry since
     (``haskond.core.Localizer.pose_now``).
     """
-    return {
+    msg = {
         "stamp": stamp,
         "robot": robot,
         "frame_id": FRAME_ID,
@@ -83,6 +84,9 @@ def pose_message(
         "source": source,
         "seq": seq,
     }
+    if pose.floor is not None:
+        msg["floor"] = pose.floor
+    return msg
 
 
 def status_online(

@@ -3,7 +3,8 @@
 [P] pure. A :class:`Pose` is in the map frame: ``x``, ``y`` metres, ``theta`` radians
 (REP-103: counter-clockwise from the x axis, in (-pi, pi]), ``cov`` the 3 x 3 covariance
 of (x, y, theta) over the whole particle set (variances, i.e. 1-sigma squared; m^2, m rad,
-rad^2), plus the filter's health at that moment.
+rad^2), plus the filter's health at that moment. On a map with floors ``floor`` is the
+floor the estimate is on (the map's floor number); None on a map without floors.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ def _frozen_cov(cov: Any) -> NDArray[np.float64]:
 
 @dataclass(frozen=True, slots=True)
 class Pose:
-    """A pose estimate. ``cov`` is 3 x 3 (x, y, theta), 1-sigma squared, whole set."""
+    """A pose estimate. ``cov`` is 3 x 3 (x, y, theta), 1-sigma squared; ``floor`` the
+    estimate's floor on a map with floors (None without)."""
 
     x: float
     y: float
@@ -36,6 +38,7 @@ class Pose:
     ess: float = 0.0
     n_particles: int = 0
     cluster_weight: float = 1.0
+    floor: int | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cov", _frozen_cov(self.cov))
@@ -47,6 +50,7 @@ class Pose:
             (self.x, self.y, self.theta, self.converged, self.ess, self.n_particles)
             == (other.x, other.y, other.theta, other.converged, other.ess, other.n_particles)
             and self.cluster_weight == other.cluster_weight
+            and self.floor == other.floor
             and bool(np.array_equal(self.cov, other.cov))
         )
 
@@ -57,8 +61,9 @@ class Pose:
         return math.hypot(self.x - x_m, self.y - y_m)
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready dict: ``x, y, theta, cov`` (row-major list of 9) and health."""
-        return {
+        """A JSON-ready dict: ``x, y, theta, cov`` (row-major list of 9) and health, and
+        ``floor`` when it is known (a map with floors)."""
+        d: dict[str, Any] = {
             "x": self.x,
             "y": self.y,
             "theta": self.theta,
@@ -68,6 +73,9 @@ class Pose:
             "n_particles": self.n_particles,
             "cluster_weight": self.cluster_weight,
         }
+        if self.floor is not None:
+            d["floor"] = self.floor
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Pose:
@@ -81,4 +89,5 @@ class Pose:
             ess=float(d.get("ess", 0.0)),
             n_particles=int(d.get("n_particles", 0)),
             cluster_weight=float(d.get("cluster_weight", 1.0)),
+            floor=None if d.get("floor") is None else int(d["floor"]),
         )

@@ -22,7 +22,8 @@ import hashlib
 import io
 import json
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +34,12 @@ from haskond.errors import RadioMapError
 
 FORMAT = "rfkon-radiomap"
 VERSION = 2
-READ_VERSIONS = (1, 2)
-"""Version 2 adds ``n_scans`` per landmark (how many scans the survey took there)."""
+"""The version a map without floors is written as (unchanged, so its content hash too)."""
+FLOORS_VERSION = 3
+"""The version a map with floors is written as."""
+READ_VERSIONS = (1, 2, 3)
+"""Version 2 adds ``n_scans`` per landmark (how many scans the survey took there); version
+3 adds ``floor`` per landmark and the optional ``transitions`` list."""
 RSS_MIN_DBM = -120.0
 RSS_MAX_DBM = 0.0
 DEFAULT_MARGIN_M = 1.0
@@ -45,6 +50,45 @@ FloatArray = NDArray[np.float64]
 def normalize_bssid(bssid: str) -> str:
     """The canonical spelling of a BSSID: stripped, lower-case."""
     return bssid.strip().lower()
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    """A place where the robot can change floor (a lift, a staircase): a disc of
+    ``radius_m`` around ``(x_m, y_m)`` (m, map frame) joining ``floor_a`` and ``floor_b``."""
+
+    floor_a: int
+    floor_b: int
+    x_m: float
+    y_m: float
+    radius_m: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON object of ``docs/radio-map.md``: ``floor_a, floor_b, x, y, radius_m``."""
+        return {
+            "floor_a": self.floor_a,
+            "floor_b": self.floor_b,
+            "x": self.x_m,
+            "y": self.y_m,
+            "radius_m": self.radius_m,
+        }
+
+
+def _transition(t: Transition | Mapping[str, Any], i: int) -> Transition:
+    if isinstance(t, Transition):
+        return t
+    if not isinstance(t, Mapping):
+        raise RadioMapError(f"transition {i} must be an object")
+    try:
+        fa, fb = t["floor_a"], t["floor_b"]
+        if any(isinstance(f, bool) or not isinstance(f, int) for f in (fa, fb)):
+            raise TypeError(f"floor_a and floor_b must be integers, got {fa!r}, {fb!r}")
+        vals = [t["x"], t["y"], t["radius_m"]]
+        if any(isinstance(v, bool) or not isinstance(v, int | float) for v in vals):
+            raise TypeError("x, y and radius_m must be numbers")
+    except (KeyError, TypeError) as err:
+        raise RadioMapError(f"transition {i} is malformed: {err}") from err
+    return Transition(int(fa), int(fb), float(vals[0]), float(vals[1]), float(vals[2]))
 
 
 class RadioMap:
@@ -61,11 +105,16 @@ class RadioMap:
         bounds: ``(xmin, ymin, xmax, ymax)`` of the mapped area in metres; default: the
             landmarks' bounding box grown by ``margin_m``. Every landmark must lie inside.
         margin_m: the margin used when ``bounds`` is not given.
+        floors: optional ``(L,)`` integer floor of each landmark (a building is one map;
+            the floors share the frame, the bounds and the AP columns). None: one floor.
+        transitions: optional places where the floor can change (:class:`Transition` or
+            dicts with ``floor_a, floor_b, x, y, radius_m``); only with ``floors``, each
+            joining two different floors of the map, radius > 0.
 
     Raises:
         RadioMapError: naming the problem (shape mismatch, duplicate BSSID, RSS out of
         range, no landmarks, non-finite positions, landmark outside the bounds, more
-        detections than scans).
+        detections than scans, a floor that is not a whole number, a bad transition).
     """
 
     def __init__(
@@ -78,6 +127,8 @@ class RadioMap:
         bounds: Sequence[float] | None = None,
         margin_m: float = DEFAULT_MARGIN_M,
         n_scans: ArrayLike | None = None,
+        floors: ArrayLike | None = None,
+        transitions: Sequence[Transition | Mapping[str, Any]] | None = None,
     ) -> None:
         pos = _as_float_array(positions, "positions")
         if pos.ndim != 2 or pos.shape[1] != 2:
@@ -162,6 +213,11 @@ class RadioMap:
         if b[2] - b[0] <= 0 or b[3] - b[1] <= 0:
             raise RadioMapError("the map area is empty: give bounds or a margin > 0")
         self._bounds = (float(b[0]), float(b[1]), float(b[2]), float(b[3]))
+        self._floors, self._transitions = _check_floors(floors, transitions, n_landmarks)
+        self._floor_ids: tuple[int, ...] = (
+            () if self._floors is None else tuple(int(f) for f in np.unique(self._floors))
+        )
+        self._floor_maps: dict[int, RadioMap] = {}
         self._spacing_m: float | None = None  # median_spacing_m, computed once (immutable)
         self._index: NearestLandmarkIndex | None = None
 
@@ -204,6 +260,57 @@ class RadioMap:
         """``(L,)`` scans taken at each landmark, or None when unknown (version-1 maps)."""
         return self._n_scans
 
+    @property
+    def floors(self) -> NDArray[np.int64] | None:
+        """``(L,)`` floor of each landmark, or None for a map without floors (one floor)."""
+        return self._floors
+
+    @property
+    def floor_ids(self) -> tuple[int, ...]:
+        """The distinct floors, ascending; ``()`` for a map without floors."""
+        return self._floor_ids
+
+    @property
+    def n_floors(self) -> int:
+        """Number of floors (1 for a map without floors)."""
+        return max(1, len(self._floor_ids))
+
+    @property
+    def transitions(self) -> tuple[Transition, ...]:
+        """The declared floor-change places (empty: none declared)."""
+        return self._transitions
+
+    def floor_landmarks(self, floor: int) -> NDArray[np.intp]:
+        """Indexes of the landmarks on ``floor`` (allocates). A map without floors: all.
+
+        Raises RadioMapError for a floor the map does not have."""
+        if self._floors is None:
+            return np.arange(self.n_landmarks, dtype=np.intp)
+        if floor not in self._floor_ids:
+            raise RadioMapError(f"the map has no floor {floor} (floors {list(self._floor_ids)})")
+        return np.flatnonzero(self._floors == floor).astype(np.intp)
+
+    def floor_map(self, floor: int) -> RadioMap:
+        """The landmarks of one floor as a map without floors, with this map's bounds and AP
+        columns (an AP never heard on that floor is an all-NaN column). Cached: the map is
+        immutable. A map without floors returns itself."""
+        if self._floors is None:
+            return self
+        sub = self._floor_maps.get(floor)
+        if sub is None:
+            rows = self.floor_landmarks(floor)
+            sub = RadioMap(
+                self._positions[rows],
+                self._bssids,
+                self._rss[rows],
+                std=None if self._std is None else self._std[rows],
+                count=None if self._count is None else self._count[rows],
+                bounds=self._bounds,
+                n_scans=None if self._n_scans is None else self._n_scans[rows],
+            )
+            self._floor_maps[floor] = sub
+        return sub
+
     def detection_rate(self) -> FloatArray | None:
         """``(L, A)`` fraction of a landmark's scans that detected each AP (allocates).
 
@@ -239,16 +346,29 @@ class RadioMap:
             self._index = NearestLandmarkIndex(self._positions, self._bounds)
         return self._index
 
-    def nearest_landmark(self, xy: ArrayLike) -> NDArray[np.intp]:
-        """Index of the nearest landmark for each of the ``(N, 2)`` points (allocates)."""
+    def nearest_landmark(self, xy: ArrayLike, floor: int | None = None) -> NDArray[np.intp]:
+        """Index of the nearest landmark for each of the ``(N, 2)`` points (allocates).
+
+        ``floor``: only that floor's landmarks are candidates (the index returned is still
+        this map's); None: every landmark (a map with floors compares x-y only)."""
         pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        return self.nearest_index.query(pts[:, 0], pts[:, 1])
+        if floor is None or self._floors is None:
+            return self.nearest_index.query(pts[:, 0], pts[:, 1])
+        rows = self.floor_landmarks(floor)
+        return rows[self.floor_map(floor).nearest_index.query(pts[:, 0], pts[:, 1])]
 
     def median_spacing_m(self) -> float:
-        """Median distance from a landmark to its nearest neighbour (area scale if L == 1).
-        O(L^2) the first time; the map is immutable, so later calls return that value."""
+        """Median distance from a landmark to its nearest neighbour on the same floor (area
+        scale if L == 1). O(L^2) the first time; the map is immutable, so later calls
+        return that value."""
         if self._spacing_m is None:
-            self._spacing_m = _median_spacing(self._positions, self._bounds)
+            if self._floors is None:
+                self._spacing_m = _median_spacing(self._positions, self._bounds)
+            else:
+                nn = [
+                    _nearest_distances(self._positions[self._floors == f]) for f in self._floor_ids
+                ]
+                self._spacing_m = _median_of(np.concatenate(nn), self._bounds)
         return self._spacing_m
 
     # -- equality and conversion ------------------------------------------------------------
@@ -264,12 +384,18 @@ class RadioMap:
             and _same(self._std, other._std)
             and _same(self._count, other._count)
             and _same(self._n_scans, other._n_scans)
+            and _same(self._floors, other._floors)
+            and self._transitions == other._transitions
         )
 
     __hash__ = None  # type: ignore[assignment]
 
     def __repr__(self) -> str:
-        return f"RadioMap({self.n_landmarks} landmarks, {self.n_aps} APs, bounds={self._bounds})"
+        floors = f", floors={list(self._floor_ids)}" if self._floors is not None else ""
+        return (
+            f"RadioMap({self.n_landmarks} landmarks, {self.n_aps} APs, "
+            f"bounds={self._bounds}{floors})"
+        )
 
     def content_hash(self) -> str:
         """16 hex digits identifying the map's content (sha256 of its canonical JSON): a
@@ -278,10 +404,11 @@ class RadioMap:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON document of ``docs/radio-map.md`` (NaN written as null)."""
+        """The JSON document of ``docs/radio-map.md`` (NaN written as null); version 2
+        without floors (as before floors existed), version 3 with them."""
         doc: dict[str, Any] = {
             "format": FORMAT,
-            "version": VERSION,
+            "version": VERSION if self._floors is None else FLOORS_VERSION,
             "bounds": list(self._bounds),
             "bssids": list(self._bssids),
             "landmarks": [],
@@ -298,7 +425,11 @@ class RadioMap:
                 lm["count"] = [int(c) for c in self._count[i]]
             if self._n_scans is not None:
                 lm["n_scans"] = int(self._n_scans[i])
+            if self._floors is not None:
+                lm["floor"] = int(self._floors[i])
             doc["landmarks"].append(lm)
+        if self._transitions:
+            doc["transitions"] = [t.to_dict() for t in self._transitions]
         return doc
 
     @classmethod
@@ -322,13 +453,16 @@ class RadioMap:
         has_std = all("std" in lm for lm in dicts)
         has_count = all("count" in lm for lm in dicts)
         has_scans = version >= 2 and all("n_scans" in lm for lm in dicts)
+        has_floor = version >= 3 and all("floor" in lm for lm in dicts)
         keys = [("std", has_std), ("count", has_count)]
         if version >= 2:
             keys.append(("n_scans", has_scans))
+        if version >= 3:
+            keys.append(("floor", has_floor))
         for key, every in keys:
             if not every and any(key in lm for lm in dicts):
                 raise RadioMapError(f"{key!r} must be given for every landmark or for none")
-        pos, rss, std, cnt, scans = [], [], [], [], []
+        pos, rss, std, cnt, scans, floors = [], [], [], [], [], []
         for i, lm in enumerate(landmarks):
             if not isinstance(lm, dict):
                 raise RadioMapError(f"landmark {i} must be an object")
@@ -343,11 +477,18 @@ class RadioMap:
                     if isinstance(lm["n_scans"], bool) or not isinstance(lm["n_scans"], int):
                         raise TypeError(f"n_scans must be a whole number, got {lm['n_scans']!r}")
                     scans.append(lm["n_scans"])
+                if has_floor:
+                    if isinstance(lm["floor"], bool) or not isinstance(lm["floor"], int):
+                        raise TypeError(f"floor must be an integer, got {lm['floor']!r}")
+                    floors.append(lm["floor"])
             except (KeyError, TypeError, ValueError) as err:
                 raise RadioMapError(f"landmark {i} is malformed: {err}") from err
         if not all(isinstance(b, str) for b in doc["bssids"]):
             raise RadioMapError("bssids must be strings")
         bounds = doc.get("bounds")
+        transitions = doc.get("transitions") if version >= 3 else None
+        if transitions is not None and not isinstance(transitions, list):
+            raise RadioMapError("radio map field 'transitions' must be a list")
         return cls(
             np.array(pos, dtype=np.float64),
             doc["bssids"],
@@ -356,6 +497,8 @@ class RadioMap:
             count=np.array(cnt, dtype=np.float64) if has_count else None,
             bounds=bounds,
             n_scans=np.array(scans, dtype=np.float64) if has_scans else None,
+            floors=np.array(floors, dtype=np.int64) if has_floor else None,
+            transitions=transitions,
         )
 
     def save(self, path: str | Path) -> None:
@@ -386,6 +529,7 @@ class RadioMap:
         rss: ArrayLike,
         *,
         drop_unheard: bool = True,
+        floors: ArrayLike | None = None,
         **kwargs: Any,
     ) -> RadioMap:
         """Build a map from raw survey samples.
@@ -393,8 +537,10 @@ class RadioMap:
         ``positions`` ``(S, 2)`` metres and ``rss`` ``(S, A)`` dBm (NaN = not detected), one
         row per scan. Rows at the same position are one landmark, and their number is the
         landmark's ``n_scans``; per AP the mean, standard deviation (ddof 0) and count of the
-        *detected* values only. APs never detected are dropped when ``drop_unheard``. Other
-        keyword arguments go to :class:`RadioMap`.
+        *detected* values only. APs never detected are dropped when ``drop_unheard``.
+        ``floors``: one integer floor per sample; rows at the same position on the same floor
+        are one landmark (landmarks ordered by floor, then x, then y); None: one floor (the
+        map has no floors). Other keyword arguments go to :class:`RadioMap`.
         """
         pos = _as_float_array(positions, "positions").reshape(-1, 2)
         values = _as_float_array(rss, "rss")
@@ -405,7 +551,16 @@ class RadioMap:
             )
         if pos.shape[0] == 0:
             raise RadioMapError("no samples")
-        uniq, inverse = np.unique(pos, axis=0, return_inverse=True)
+        landmark_floors = None
+        if floors is None:
+            uniq, inverse = np.unique(pos, axis=0, return_inverse=True)
+        else:
+            per_sample = _whole_numbers(floors, "floors")
+            if per_sample.shape != (pos.shape[0],):
+                raise RadioMapError(f"floors must hold one floor per sample ({pos.shape[0]})")
+            keyed = np.column_stack([per_sample.astype(np.float64), pos])
+            uniq_f, inverse = np.unique(keyed, axis=0, return_inverse=True)
+            landmark_floors, uniq = uniq_f[:, 0].astype(np.int64), uniq_f[:, 1:]
         inverse = inverse.reshape(-1)
         heard = ~np.isnan(values)
         n_l, n_a = uniq.shape[0], len(names)
@@ -433,6 +588,7 @@ class RadioMap:
             std=std[:, keep],
             count=count[:, keep],
             n_scans=kwargs.pop("n_scans", n_scans),
+            floors=landmark_floors,
             **kwargs,
         )
 
@@ -647,10 +803,23 @@ def _nearest_candidates(positions: FloatArray, raster: Raster) -> NDArray[np.int
 
 
 def _median_spacing(positions: FloatArray, bounds: Sequence[float]) -> float:
-    n = positions.shape[0]
+    return _median_of(_nearest_distances(positions), bounds)
+
+
+def _median_of(nearest_m: FloatArray, bounds: Sequence[float]) -> float:
+    """The median of the finite, positive nearest-neighbour distances (area scale if none)."""
     x0, y0, x1, y1 = bounds
-    if n < 2:
+    finite = nearest_m[np.isfinite(nearest_m) & (nearest_m > 0)]
+    if finite.size == 0:
         return max(x1 - x0, y1 - y0) / 4.0
+    return float(np.median(finite))
+
+
+def _nearest_distances(positions: FloatArray) -> FloatArray:
+    """Each landmark's distance to its nearest other landmark (inf for a lone one)."""
+    n = positions.shape[0]
+    if n < 2:
+        return np.full(n, np.inf)
     best = np.full(n, np.inf)
     chunk = max(1, 2_000_000 // n)
     for s in range(0, n, chunk):
@@ -661,10 +830,45 @@ def _median_spacing(positions: FloatArray, bounds: Sequence[float]) -> float:
         rows = np.arange(d.shape[0])
         d[rows, rows + s] = np.inf
         best[s : s + chunk] = d.min(axis=1)
-    finite = best[np.isfinite(best) & (best > 0)]
-    if finite.size == 0:
-        return max(x1 - x0, y1 - y0) / 4.0
-    return float(np.median(finite))
+    return best
+
+
+def _whole_numbers(value: ArrayLike, name: str) -> NDArray[np.int64]:
+    a = np.asarray(value)
+    if a.dtype == bool or a.ndim != 1:
+        raise RadioMapError(f"{name} must be a list of integers")
+    f = _as_float_array(a, name)
+    if not np.all(np.isfinite(f)) or np.any(f != np.round(f)):
+        raise RadioMapError(f"{name} must hold whole numbers")
+    return f.astype(np.int64)
+
+
+def _check_floors(
+    floors: ArrayLike | None,
+    transitions: Sequence[Transition | Mapping[str, Any]] | None,
+    n_landmarks: int,
+) -> tuple[NDArray[np.int64] | None, tuple[Transition, ...]]:
+    """The validated, read-only ``floors`` and the transitions of a map."""
+    if floors is None:
+        if transitions:
+            raise RadioMapError("transitions need a map with floors")
+        return None, ()
+    fl = _whole_numbers(floors, "floors")
+    if fl.shape != (n_landmarks,):
+        raise RadioMapError(f"floors must hold one floor per landmark ({n_landmarks})")
+    have = set(int(f) for f in np.unique(fl))
+    out = []
+    for i, raw in enumerate(transitions or ()):
+        t = _transition(raw, i)
+        if t.floor_a == t.floor_b or not {t.floor_a, t.floor_b} <= have:
+            raise RadioMapError(
+                f"transition {i} must join two different floors of the map "
+                f"({sorted(have)}), got {t.floor_a} and {t.floor_b}"
+            )
+        if not all(math.isfinite(v) for v in (t.x_m, t.y_m)) or not t.radius_m > 0:
+            raise RadioMapError(f"transition {i}: x, y must be finite and radius_m > 0")
+        out.append(t)
+    return _frozen(fl), tuple(out)
 
 
 def _as_float_array(value: ArrayLike, name: str) -> FloatArray:

@@ -57,6 +57,8 @@ class Recovery:
         slow_rate: the smallest learning rate of the gap statistics.
         gap_floor: the smallest standard deviation of the gap (nats), also the prior's.
         prior_scans: scans after a reset judged against the prior before learning starts.
+        probe_floor: on a map with floors, ``(P,)`` floor index of each probe: an injected
+            particle takes its probe's floor (:meth:`inject`'s ``floor``).
     """
 
     def __init__(
@@ -74,6 +76,7 @@ class Recovery:
         slow_rate: float = 0.05,
         gap_floor: float = 0.75,
         prior_scans: float = 5.0,
+        probe_floor: NDArray[np.intp] | None = None,
     ) -> None:
         if not gap_hi > gap_lo:
             raise ValueError("recovery_gap_hi must exceed recovery_gap_lo")
@@ -101,6 +104,8 @@ class Recovery:
         self._lm_y = probe_xy_m[:, 1].astype(F32)
         self.spacing_m = max(spacing_m, 1e-3)
         self._sigma = F32(max(spacing_m / 2.0, 0.05))
+        self._probe_floor = probe_floor
+        self._floor_inj = None if probe_floor is None else np.empty(m_inj, np.intp)
         self.reset()
 
     def reset(self) -> None:
@@ -151,12 +156,19 @@ class Recovery:
             np.exp(pw, out=pw)
         return count
 
-    def inject(self, state: NDArray[np.float32], count: int, rng: np.random.Generator) -> None:
+    def inject(
+        self,
+        state: NDArray[np.float32],
+        count: int,
+        rng: np.random.Generator,
+        floor: NDArray[np.intp] | None = None,
+    ) -> None:
         """Move ``count`` (from :meth:`count`) particles of ``state`` (rows x, y, theta) to
         draws around the probe landmarks weighted by the accumulated likelihood. They keep
         their headings: a moving robot's heading comes from odometry, and the belief's
         heading distribution is a better proposal than a uniform one (a stationary robot
-        does not care). Positions are not clamped. No allocation."""
+        does not care). Positions are not clamped. ``floor`` (a map with floors): the
+        particles' floor indexes, the injected ones set to their probe's. No allocation."""
         anc_all = self._resampler.draw(self._probe_w, rng)
         anc = self._anc[:count]
         anc_all.take(self._pick[:count], out=anc, mode="clip")
@@ -170,3 +182,7 @@ class Recovery:
         slots = self._slots[:count]
         for r in range(2):
             state[r][slots] = inj[r]
+        if floor is not None and self._probe_floor is not None and self._floor_inj is not None:
+            f = self._floor_inj[:count]
+            self._probe_floor.take(anc, out=f, mode="clip")
+            floor[slots] = f

@@ -182,7 +182,7 @@ def test_since_floor_and_map_filters(mongo_server: MongoServer, coll: Any) -> No
         ]
     )
     uri, db = mongo_server.uri, coll.database.name
-    with pytest.raises(RadioMapError, match="3 floors/maps"):
+    with pytest.raises(RadioMapError, match="2 maps: map 'hall' \\(1 scans\\), map 'lab'"):
         load_radio_map(uri, db)
     m = load_radio_map(uri, db, floor=0, map_id="lab")
     assert m.rss[0, 0] == pytest.approx(-70.0) and m.n_scans[0] == 2
