@@ -442,10 +442,11 @@ def run(
     max_walks: int | None = None,
     max_scans: int | None = None,
     data_dir: Path = DATA_DIR,
-    parts: Sequence[str] = PARTS,
-    sparse: bool = True,
+    parts: Sequence[str] = ("floor5",),
+    sparse: bool = False,
 ) -> dict[str, Any]:
-    """The benchmark's ``parts``; returns the ``--json`` object (errors in metres)."""
+    """The benchmark's ``parts`` (default: floor 5's full survey only, as before floor 6;
+    the command line runs every part); returns the ``--json`` object (errors in metres)."""
     opts = dict(filter_opts or {})
     unknown = sorted(set(parts) - set(PARTS))
     if unknown:

@@ -318,3 +318,40 @@ def test_pose_floor_in_dict_and_message_only_when_known() -> None:
     assert "floor" not in msgs[0] and msgs[1]["floor"] == 6
     assert "floor" not in _format_pose(msgs[0])
     assert _format_pose(msgs[1]).endswith(" floor=6")
+
+
+# -- the bench's new parts, reduced ----------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_wifine_bench_floor6_sparse_and_lift_rides_reduced() -> None:
+    from bench import real_wifine
+
+    result = real_wifine.run(
+        n_particles=100, seed=0, max_walks=1, max_scans=9, parts=real_wifine.PARTS, sparse=True
+    )
+    f6 = result["floor6"]
+    assert f6["map"] == {"landmarks": 143, "aps": 154}  # the floor-6 README's cells and APs
+    for density, walks in (("third", 5), ("two_thirds", 10)):
+        block = f6["sparse"][density]
+        assert block["map"]["walks"] == walks
+        assert block["map"]["landmarks"] < f6["map"]["landmarks"]
+        assert set(block["filter"]) == set(f6["filter"])
+    multi = result["multifloor"]
+    assert multi["map"]["floors"] == [5, 6]
+    assert multi["map"]["landmarks"] == 195 + 143
+    s = multi["filter"]
+    assert 0.0 <= s["floor_correct"] <= 1.0 and math.isfinite(s["mean_m"])
+    assert multi["filter_detail"]["n"] == 9 - real_wifine.SKIP_SCANS
+    pooled = multi["single_floor_mean_m"]  # floors 5 and 6 pooled: between their means
+    means = sorted(result[f]["filter"]["mean_m"] for f in ("floor5", "floor6"))
+    assert means[0] - 1e-9 <= pooled <= means[1] + 1e-9
+
+
+def test_switch_delays_count_scans_until_the_reported_floor_is_right() -> None:
+    from bench.real_wifine import switch_delays
+
+    truth = np.array([5, 5, 5, 6, 6, 6, 6, 5, 5])
+    assert switch_delays(np.array([5, 5, 5, 6, 6, 6, 6, 5, 5]), truth) == [0, 0]
+    assert switch_delays(np.array([5, 5, 5, 5, 5, 6, 6, 6, 5]), truth) == [2, 1]
+    assert switch_delays(np.array([5, 5, 5, 5, 5, 5, 5, 6, 6]), truth) == [5, 3]  # never: +1
