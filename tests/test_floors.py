@@ -355,3 +355,20 @@ def test_switch_delays_count_scans_until_the_reported_floor_is_right() -> None:
     assert switch_delays(np.array([5, 5, 5, 6, 6, 6, 6, 5, 5]), truth) == [0, 0]
     assert switch_delays(np.array([5, 5, 5, 5, 5, 6, 6, 6, 5]), truth) == [2, 1]
     assert switch_delays(np.array([5, 5, 5, 5, 5, 5, 5, 6, 6]), truth) == [5, 3]  # never: +1
+
+
+def test_the_pose_schema_takes_the_floor() -> None:
+    jsonschema = pytest.importorskip("jsonschema")
+    from pathlib import Path
+
+    schema = json.loads(
+        (Path(__file__).resolve().parent.parent / "docs/schemas/pose.schema.json").read_text()
+    )
+    pose = Pose(1.0, 2.0, 0.5, np.eye(3) * 0.01, True, 900.0, 1000, 0.9, floor=6)
+    msg = pose_message(
+        pose, robot="r1", stamp=1.0, health=Health("converged", 0.5, 0.1, 0, 0), seq=1,
+        matched_aps=4,
+    )  # fmt: skip
+    jsonschema.validate(msg, schema)
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({**msg, "floor": "six"}, schema)

@@ -275,3 +275,33 @@ def test_cli_map_build_unreachable_exits_1(tmp_path: Path) -> None:
     assert "haskond map build: error: cannot reach MongoDB" in proc.stderr
     assert ":pw@" not in proc.stderr and "u:***@" in proc.stderr
     assert not (tmp_path / "m.json").exists()
+
+
+def test_build_without_floor_takes_every_floor_of_the_site(
+    mongo_server: MongoServer,  # noqa: F811
+    coll: Any,
+    tmp_path: Path,
+) -> None:
+    pos5, bssids, rss5 = survey(6)
+    pos6, _, rss6 = survey(7)
+    pos6[: len(pos5) // 2] = pos5[: len(pos5) // 2]  # some places surveyed on both floors
+    insert_survey(coll, pos5, bssids, rss5, floor=5, map_id="lab")
+    insert_survey(coll, pos6, bssids, rss6, floor=6, map_id="lab")
+    uri, db = mongo_server.uri, coll.database.name
+    got = load_radio_map(uri, db)
+    want = RadioMap.from_samples(
+        np.concatenate([pos5, pos6]),
+        bssids,
+        np.concatenate([rss5, rss6]),
+        floors=[5] * len(pos5) + [6] * len(pos6),
+    )
+    assert_maps_match(got, want)
+    np.testing.assert_array_equal(got.floors, want.floors)
+    assert got.floor_ids == (5, 6)
+    one = load_radio_map(uri, db, floor=6)  # one floor asked for: a map without floors
+    assert one.floors is None
+    assert_maps_match(one, RadioMap.from_samples(pos6, bssids, rss6))
+    out = tmp_path / "building.json"
+    argv = ["map", "build", "--mongo", uri, "--db", db, "--out", str(out)]
+    assert main(argv) == 0
+    assert RadioMap.load(out).floor_ids == (5, 6)
