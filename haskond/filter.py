@@ -387,8 +387,9 @@ class ParticleFilter:
     ) -> None:
         """Particles drawn around a pose with a 3 x 3 covariance (m^2, rad^2); equal weights.
 
-        On a map with floors, all on ``floor`` (ValueError for a floor the map lacks), or
-        spread uniformly over the floors when it is None.
+        On a map with floors, all on ``floor`` (ValueError, before anything changes, for a
+        floor the map lacks), or spread uniformly over the floors when it is None; a map
+        with fewer than two floors ignores ``floor``.
 
         ``cov`` is a pose covariance in the sense :meth:`estimate` reports one (the
         particles' x-y spread x ``cov_spread_factor`` plus the map term ``cov_map_factor`` x
@@ -397,6 +398,9 @@ class ParticleFilter:
         max(v - map term, v / 20) / ``cov_spread_factor`` (scaled as D cov D with a diagonal
         D, so the correlations and positive definiteness are kept).
         """
+        on = None  # the floor index, checked before anything is drawn
+        if self._floors is not None and floor is not None:
+            on = self._floors.index_of(floor)
         c = np.array(cov, dtype=np.float64).reshape(3, 3)
         map_var = self.estimator.map_var_m2
         spread = self.estimator.spread_factor
@@ -414,10 +418,10 @@ class ParticleFilter:
         self._buf[2] = theta_rad + draws[2]
         wrap_inplace(self._buf[2], self._tmp)
         if self._floors is not None:
-            if floor is None:
+            if on is None:
                 self._floors.spread(self._rng)
             else:
-                self._floors.put_all(floor)
+                self._floors.index.fill(on)
         self._after_reset()
 
     def _after_reset(self) -> None:
@@ -638,12 +642,12 @@ class _Floors:
         """Every particle on a uniformly drawn floor (a global reset)."""
         self.index[:] = rng.integers(0, self.f, size=self.n)
 
-    def put_all(self, floor: int) -> None:
-        """Every particle on ``floor`` (a floor number of the map)."""
+    def index_of(self, floor: int) -> int:
+        """The index of ``floor`` (a floor number of the map); ValueError when it has none."""
         hit = np.flatnonzero(self.ids == int(floor))
         if hit.size == 0:
             raise ValueError(f"the map has no floor {floor} (floors {self.ids.tolist()})")
-        self.index.fill(int(hit[0]))
+        return int(hit[0])
 
     def take(self, ancestors: NDArray[np.intp]) -> None:
         """The resampled particles' floors (``ancestors`` as in the state's resampling)."""

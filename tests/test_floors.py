@@ -177,8 +177,10 @@ def test_resets_spread_over_all_floors_or_put_every_particle_on_one() -> None:
     assert set(pf.particle_floors.tolist()) == {6}  # type: ignore[union-attr]
     pf.reset_gaussian(4.0, 3.0, 0.0, np.diag([0.5, 0.5, 0.1]))
     assert set(pf.particle_floors.tolist()) == {5, 6}  # type: ignore[union-attr]
+    before = pf.particles.copy()
     with pytest.raises(ValueError, match="no floor 7"):
-        pf.reset_gaussian(4.0, 3.0, 0.0, np.diag([0.5, 0.5, 0.1]), floor=7)
+        pf.reset_gaussian(1.0, 1.0, 0.0, np.diag([0.5, 0.5, 0.1]), floor=7)
+    np.testing.assert_array_equal(pf.particles, before)  # refused before anything moved
 
 
 def test_the_estimate_is_the_majority_floors_particles() -> None:
