@@ -294,7 +294,7 @@ def run_filter(
     }
     detail = {
         "n": int(e.size),
-        "converged_p95_m": float(np.percentile(e, 95)) if c.any() else None,
+        "converged_p95_m": float(np.percentile(e[c], 95)) if c.any() else None,
         "converged_radius_m": radius_m,
         "injected_per_scan_after_5": injected_late / max(updates_late, 1),
     }
