@@ -109,7 +109,8 @@ class FilterOptions:
             heading matters and can be known), also a concentrated heading there: mean
             resultant length at least ``converged_heading_r`` (0.9: about 26 degrees).
         floor_switch_p: on a map with floors that declares no transition area, the
-            probability per scan that a particle moves to another floor (anywhere).
+            probability per scan that a particle moves to another floor (anywhere); 0.03
+            chosen on WiFine's validation rides (``docs/filter.md``, *Floors*).
         floor_transition_p: on a map that declares transition areas, that probability for
             a particle inside one (on one of its two floors); 0 elsewhere.
     """
@@ -141,7 +142,7 @@ class FilterOptions:
     converged_support: float = 0.9
     converged_heading_after_m: float = 0.5
     converged_heading_r: float = 0.9
-    floor_switch_p: float = 0.01
+    floor_switch_p: float = 0.03
     floor_transition_p: float = 0.25
 
     @classmethod
