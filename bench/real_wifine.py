@@ -41,7 +41,9 @@ Protocol (``bench/data/wifine_floor5/README.md``, issue 9):
   scans until the reported floor is right (0: right at once), ``switch_delay_scans_max``
   their maximum. ``single_floor_mean_m``: the filter's mean error on floors 5 and 6 (their
   scored scans pooled), the figure the rides' error is held against (issue 16: at most
-  1.1 x). ``val``: the same on the validation rides.
+  1.1 x). ``known_floor_mean_m``: the mean error on the same test rides when the true floor
+  is given to the filter before every scan (``ParticleFilter.set_floor``): the rides'
+  single-floor figure. ``val``: the same on the validation rides.
 
 Seeds: walk ``w``'s filter and odometry noise derive from ``--seed`` with
 ``numpy.random.SeedSequence([seed, w, stream])``.
@@ -189,9 +191,11 @@ def run_walk(
     seed: int,
     index: int,
     filter_opts: Mapping[str, Any],
+    known_floor: bool = False,
 ) -> dict[str, Any]:
     """One test walk: per scan error (m), inside-95 and converged flags, reported floor
-    (-1 when the pose has none); injections."""
+    (-1 when the pose has none); injections. ``known_floor``: the walk's true floor is
+    given to the filter before every scan (``ParticleFilter.set_floor``)."""
     from haskond.filter import ParticleFilter
 
     rng = np.random.default_rng(_seed(seed, index, _STREAM_ODOM))
@@ -210,6 +214,8 @@ def run_walk(
             dx, dy, dth = odom[k - 1]
             pf.predict(float(dx), float(dy), float(dth))
         row = walk.rss_dbm[k]
+        if known_floor and walk.floor is not None:
+            pf.set_floor(int(walk.floor[k]))
         pf.update({names[j]: float(row[j]) for j in np.flatnonzero(~np.isnan(row))})
         pose = pf.estimate()
         tx, ty = walk.xy_m[k]
@@ -267,6 +273,7 @@ def run_filter(
     n_particles: int,
     seed: int,
     opts: Mapping[str, Any],
+    known_floor: bool = False,
 ) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
     """Every test walk through a fresh filter: (``filter`` figures, ``filter_detail``, raw
     per-walk results with the scored errors, floors and truth floors)."""
@@ -274,7 +281,7 @@ def run_filter(
     injected = updates = injected_late = updates_late = 0
     radius_m = None
     for w_i, walk in enumerate(test):
-        r = run_walk(radio_map, walk, names, n_particles, seed, w_i, opts)
+        r = run_walk(radio_map, walk, names, n_particles, seed, w_i, opts, known_floor)
         radius_m = r["converged_radius_m"]
         injected_late += r["injected_late"]
         updates_late += r["updates_late"]
@@ -429,6 +436,12 @@ def run_multifloor(
         block = {"filter": filt, "filter_detail": detail}
         if kind == "test":
             out.update(block)
+            # the same rides with the true floor given before every scan: their error
+            # without the floor question
+            known, _, _ = run_filter(
+                radio_map, walks, names, n_particles, seed, opts, known_floor=True
+            )
+            out["known_floor_mean_m"] = known["mean_m"]
         else:
             out["val"] = block
     out["time_s"] = round(time.perf_counter() - t0, 3)
@@ -525,7 +538,8 @@ def _text(result: Mapping[str, Any]) -> str:
         single = m["single_floor_mean_m"]
         ref = "-" if single is None else f"{single:.3f} m"
         lines.append(f"WiFine lift rides, floors {m['map']['floors']}: {m['map']['landmarks']} "
-                     f"landmarks; single-floor mean {ref}")  # fmt: skip
+                     f"landmarks; single-floor mean {ref}; these rides with the floor "
+                     f"known {m['known_floor_mean_m']:.3f} m")  # fmt: skip
         for label, block in (("test", m), ("val", m["val"])):
             s = block["filter"]
             lines.append(

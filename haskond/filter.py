@@ -425,6 +425,13 @@ class ParticleFilter:
                 self._floors.index.fill(on)
         self._after_reset()
 
+    def set_floor(self, floor: int) -> None:
+        """Put every particle on ``floor`` and keep the rest of the belief (a floor known
+        from elsewhere: a lift's controller, a barometer; the bench's known-floor reference).
+        ValueError for a floor the map lacks; a map with fewer than two floors ignores it."""
+        if self._floors is not None:
+            self._floors.index.fill(self._floors.index_of(floor))
+
     def _after_reset(self) -> None:
         self._clamp()
         self._w.fill(F32(1.0 / self.n))

@@ -183,6 +183,17 @@ def test_resets_spread_over_all_floors_or_put_every_particle_on_one() -> None:
     np.testing.assert_array_equal(pf.particles, before)  # refused before anything moved
 
 
+def test_set_floor_moves_every_particle_and_keeps_their_positions() -> None:
+    pf = ParticleFilter(building(), 500, seed=8)
+    xy = pf.particles.copy()
+    pf.set_floor(6)
+    assert set(pf.particle_floors.tolist()) == {6}  # type: ignore[union-attr]
+    np.testing.assert_array_equal(pf.particles, xy)
+    assert pf.estimate().floor == 6
+    with pytest.raises(ValueError, match="no floor 4"):
+        pf.set_floor(4)
+
+
 def test_the_estimate_is_the_majority_floors_particles() -> None:
     pf = ParticleFilter(building(), 1000, seed=6, recovery="off", floor_switch_p=0.0)
     pf.reset_gaussian(2.0, 2.0, 0.0, np.diag([0.05, 0.05, 0.01]), floor=5)
@@ -344,6 +355,7 @@ def test_wifine_bench_floor6_sparse_and_lift_rides_reduced() -> None:
     assert multi["map"]["landmarks"] == 195 + 143
     s = multi["filter"]
     assert 0.0 <= s["floor_correct"] <= 1.0 and math.isfinite(s["mean_m"])
+    assert math.isfinite(multi["known_floor_mean_m"])
     assert multi["filter_detail"]["n"] == 9 - real_wifine.SKIP_SCANS
     pooled = multi["single_floor_mean_m"]  # floors 5 and 6 pooled: between their means
     means = sorted(result[f]["filter"]["mean_m"] for f in ("floor5", "floor6"))
