@@ -68,6 +68,7 @@ def _format_pose(msg: dict[str, Any]) -> str:
         f"{msg.get('robot')} {when} x={msg.get('x', 0.0):.2f} y={msg.get('y', 0.0):.2f} m "
         f"theta={msg.get('theta', 0.0):.2f} rad sigma={sigma:.2f} m {state} "
         f"ess={msg.get('ess', 0.0):.0f} scan_age={msg.get('scan_age_s')} s"
+        + (f" floor={msg['floor']}" if msg.get("floor") is not None else "")
     )
 
 

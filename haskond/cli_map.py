@@ -46,7 +46,10 @@ def add_parser(sub: Subparsers) -> None:
         help="drop landmarks with fewer than K scans (default: %(default)s, keep all)",
     )
     b.add_argument(
-        "--floor", type=int, metavar="F", help="only scans on this floor (default: all floors)"
+        "--floor",
+        type=int,
+        metavar="F",
+        help="only scans on this floor (default: every floor of the map, one map with floors)",
     )
     b.add_argument(
         "--map",

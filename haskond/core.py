@@ -581,7 +581,17 @@ def ahead(pose: Pose, motion: Motion, bounds: tuple[float, float, float, float])
     jac[1, 2] = c * dx - s * dy
     cov = jac @ pose.cov @ jac.T
     cov[1, 0], cov[2, 0], cov[2, 1] = cov[0, 1], cov[0, 2], cov[1, 2]  # exactly symmetric
-    return Pose(x, y, theta, cov, pose.converged, pose.ess, pose.n_particles, pose.cluster_weight)
+    return Pose(
+        x,
+        y,
+        theta,
+        cov,
+        pose.converged,
+        pose.ess,
+        pose.n_particles,
+        pose.cluster_weight,
+        floor=pose.floor,
+    )
 
 
 # --------------------------------------------------------------------------- evaluation
