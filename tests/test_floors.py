@@ -402,5 +402,5 @@ def test_one_position_is_one_landmark_per_floor() -> None:
     rss = [[-50.0], [-60.0]]
     m = RadioMap(pos, ["aa:00:00:00:00:0a"], rss, floors=[5, 6])
     assert m.n_landmarks == 2
-    with pytest.raises(RadioMapError, match="both at .* on floor 5"):
+    with pytest.raises(RadioMapError, match=r"both at .* on floor 5"):
         RadioMap(pos, ["aa:00:00:00:00:0a"], rss, floors=[5, 5])
