@@ -1,7 +1,9 @@
 """The KONSENS wire protocol: one JSON object a line over TCP, and its ack.
 
 [P] pure: bytes in, records out; no I/O, no clock (the receiver passes ``now_s``).
-docs/konsens-protocol.md is the reference; in short:
+docs/konsens-protocol.md is the reference. The records, the line encoding and the ack
+parsing are the sender's, :mod:`haskond.konsenswire` (shared with haskond's
+contributions), re-exported here; the receiver's validation lives here. In short:
 
 * :class:`NodeMessage` (``v``, ``msg_id``, ``node``, ``tech``, ``t``, optional ``pos``,
   ``readings``, optional ``token``) <-> :func:`encode_line` / :func:`decode_line`;
@@ -19,8 +21,26 @@ from __future__ import annotations
 import json
 import math
 import re
-from dataclasses import dataclass
 from typing import Any, Final
+
+from haskond.konsenswire import (
+    DO_NOT_RESEND,
+    ERROR_CODES,
+    MAX_LINE_BYTES,
+    MAX_READINGS,
+    PROTOCOL_VERSION,
+    RESEND_LATER,
+    RSS_MAX_DBM,
+    RSS_MIN_DBM,
+    Ack,
+    NodeMessage,
+    Position,
+    ProtocolError,
+    Reading,
+    decode_ack,
+)
+from haskond.konsenswire import loads as _loads
+from haskond.konsenswire import to_line as _to_line
 
 __all__ = [
     "DO_NOT_RESEND",
@@ -44,26 +64,16 @@ __all__ = [
     "encode_line",
 ]
 
-PROTOCOL_VERSION: Final = 1
-MAX_LINE_BYTES: Final = 64 * 1024  # default line limit, newline excluded
-MAX_READINGS: Final = 1000
 MAX_MSG_ID_CHARS: Final = 128
 MAX_NODE_CHARS: Final = 64
 MAX_SSID_CHARS: Final = 256  # decoded SSIDs are <= 32 bytes; escapes make them longer
 MAX_MAP_CHARS: Final = 128
 MAX_TOKEN_CHARS: Final = 256
-RSS_MIN_DBM: Final = -120.0
-RSS_MAX_DBM: Final = 0.0
 FREQ_MAX_MHZ: Final = 100_000  # 60 GHz band tops out near 70 GHz
 T_MIN_S: Final = 946_684_800.0  # 2000-01-01: a node without a set clock is refused
 MAX_FUTURE_S: Final = 300.0  # default: a node's clock may run this far ahead
 MAX_ABS_COORD_M: Final = 1e6
 TECHS: Final = ("wifi", "bt")
-
-# Error codes: the first three say a resend cannot help, the last two say resend later.
-DO_NOT_RESEND: Final = frozenset({"invalid", "too_large", "unauthorized"})
-RESEND_LATER: Final = frozenset({"busy", "db_unavailable"})
-ERROR_CODES: Final = DO_NOT_RESEND | RESEND_LATER
 
 _MAC = re.compile(r"[0-9a-f]{2}(?::[0-9a-f]{2}){5}")
 _NODE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:@-]*")
@@ -72,69 +82,6 @@ _MESSAGE_KEYS = frozenset({"v", "msg_id", "node", "tech", "t", "pos", "readings"
 _POS_KEYS = frozenset({"x", "y", "floor", "map"})
 _WIFI_KEYS = frozenset({"mac", "rss", "freq", "ssid"})
 _BT_KEYS = frozenset({"mac", "rss"})
-
-
-class ProtocolError(ValueError):
-    """A line that breaks the protocol: ``code`` (one of :data:`ERROR_CODES`), ``detail``
-    (what and where), ``msg_id`` (the message's id when readable, else None)."""
-
-    def __init__(self, code: str, detail: str, msg_id: str | None = None) -> None:
-        super().__init__(f"{code}: {detail}")
-        self.code = code
-        self.detail = detail
-        self.msg_id = msg_id
-
-
-@dataclass(frozen=True, slots=True)
-class Position:
-    """Where the node stood: ``x``, ``y`` in m in map ``map``'s frame, on ``floor``."""
-
-    x: float
-    y: float
-    floor: int
-    map: str
-
-
-@dataclass(frozen=True, slots=True)
-class Reading:
-    """One heard transmitter: ``mac`` lower-case ``aa:bb:cc:dd:ee:ff``, ``rss`` in dBm;
-    for WiFi ``freq`` (MHz) and ``ssid`` (``""`` when hidden), for BT both None."""
-
-    mac: str
-    rss: float
-    freq: int | None = None
-    ssid: str | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class NodeMessage:
-    """One scan of one node. ``t`` Unix seconds (the node's clock); ``token`` is the
-    optional per-node secret (never stored)."""
-
-    msg_id: str
-    node: str
-    tech: str
-    t: float
-    readings: tuple[Reading, ...]
-    pos: Position | None = None
-    token: str | None = None
-    v: int = PROTOCOL_VERSION
-
-
-@dataclass(frozen=True, slots=True)
-class Ack:
-    """The answer to one line: ``ok`` with the ``ack``'ed msg_id, or an error ``code``
-    (then ``ack`` may be None when the line had no readable msg_id) and ``detail``."""
-
-    ack: str | None
-    ok: bool
-    error: str | None = None
-    detail: str | None = None
-
-    @property
-    def resend(self) -> bool:
-        """True when the sender should keep the message and try again later."""
-        return not self.ok and self.error in RESEND_LATER
 
 
 # --------------------------------------------------------------------------- checks
@@ -291,14 +238,6 @@ def _message(
     return NodeMessage(msg_id, node, tech, t, readings, pos, token)
 
 
-def _reject_constant(name: str) -> float:
-    raise ValueError(f"{name} is not JSON")
-
-
-def _loads(line: bytes | str) -> Any:
-    return json.loads(line, parse_constant=_reject_constant)
-
-
 def decode_line(
     line: bytes | str,
     *,
@@ -330,23 +269,6 @@ def decode_line(
     return _message(doc, now_s=now_s, max_future_s=max_future_s, max_readings=max_readings)
 
 
-def message_to_dict(m: NodeMessage) -> dict[str, Any]:
-    """The wire object of ``m`` (no validation; :func:`encode_line` validates)."""
-    d: dict[str, Any] = {"v": m.v, "msg_id": m.msg_id, "node": m.node, "tech": m.tech, "t": m.t}
-    if m.pos is not None:
-        p = m.pos
-        d["pos"] = {"x": p.x, "y": p.y, "floor": p.floor, "map": p.map}
-    if m.tech == "bt":
-        d["readings"] = [{"mac": r.mac, "rss": r.rss} for r in m.readings]
-    else:
-        d["readings"] = [
-            {"mac": r.mac, "rss": r.rss, "freq": r.freq, "ssid": r.ssid} for r in m.readings
-        ]
-    if m.token is not None:
-        d["token"] = m.token
-    return d
-
-
 def encode_line(m: NodeMessage, *, max_line_bytes: int = MAX_LINE_BYTES) -> bytes:
     """``m`` as one UTF-8 JSON line ending in ``\\n``.
 
@@ -355,18 +277,11 @@ def encode_line(m: NodeMessage, *, max_line_bytes: int = MAX_LINE_BYTES) -> byte
     raises :class:`ProtocolError` otherwise, so a sender never queues what KONSENS would
     refuse.
     """
-    try:
-        body = json.dumps(
-            message_to_dict(m), ensure_ascii=False, separators=(",", ":"), allow_nan=False
-        ).encode("utf-8", "surrogatepass")
-    except (ValueError, TypeError) as err:
-        raise _invalid(
-            f"cannot encode: {err}", m.msg_id if isinstance(m.msg_id, str) else None
-        ) from err
-    again = decode_line(body, max_line_bytes=max_line_bytes)
+    line = _to_line(m, max_line_bytes=max_line_bytes)
+    again = decode_line(line, max_line_bytes=max_line_bytes)
     if again != m:
         raise _invalid("message is not normalised (see NodeMessage)", again.msg_id)
-    return body + b"\n"
+    return line
 
 
 def encode_ack(a: Ack) -> bytes:
@@ -380,25 +295,6 @@ def encode_ack(a: Ack) -> bytes:
         json.dumps(d, ensure_ascii=False, separators=(",", ":")).encode("utf-8", "surrogatepass")
         + b"\n"
     )
-
-
-def decode_ack(line: bytes | str) -> Ack:
-    """Parse an ack line; raises :class:`ProtocolError` ("invalid") when it is not one."""
-    try:
-        d = _loads(line)
-    except (ValueError, UnicodeDecodeError) as err:
-        raise _invalid(f"ack is not JSON: {str(err)[:120]}", None) from err
-    if not isinstance(d, dict) or not isinstance(d.get("ok"), bool) or "ack" not in d:
-        raise _invalid("an ack is an object with 'ack' and boolean 'ok'", None)
-    ack = d["ack"]
-    if ack is not None and not isinstance(ack, str):
-        raise _invalid("ack must be a string or null", None)
-    if d["ok"]:
-        return Ack(ack, True)
-    error, detail = d.get("error"), d.get("detail", "")
-    if not isinstance(error, str) or not isinstance(detail, str):
-        raise _invalid("an error ack carries string 'error' and 'detail'", ack)
-    return Ack(ack, False, error, detail)
 
 
 # --------------------------------------------------------------------------- framing

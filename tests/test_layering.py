@@ -98,11 +98,11 @@ KNOWN_PURE = _words(
     "haskond/dsksim.py haskond/errors.py haskond/health.py "
     "haskond/events.py haskond/filter.py haskond/measurement.py haskond/odometry.py "
     "haskond/pose.py haskond/radiomap.py haskond/resample.py haskond/sessionlog.py "
-    "haskond/wifi.py sensdug/protocol.py"
+    "haskond/wifi.py haskond/konsenswire.py sensdug/protocol.py"
 )
 SENSDUG_MAY_IMPORT = _words(
     "haskond haskond.wifi haskond.config haskond.configspec haskond.scanner haskond.service "
-    "haskond.errors haskond.mongo"
+    "haskond.errors haskond.mongo haskond.outbox haskond.konsensclient haskond.konsenswire"
 )
 
 
