@@ -31,6 +31,7 @@ from haskond.configspec import (
     source_label,
 )
 from haskond.errors import ConfigError
+from haskond.konsenswire import NODE_ID
 from haskond.odometry import DEFAULT_GEOMETRY, RobotGeometry
 
 ENV_PREFIX = "HASKOND_"
@@ -106,6 +107,7 @@ class MapConfig:
     map_id: str = ""
     min_samples: int = 1
     reload_retry_s: float = 10.0
+    refresh_s: float = 0.0  # reload the source this often (as SIGHUP does); 0: only on SIGHUP
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,6 +189,28 @@ class LogConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class KonsensConfig:
+    """``[konsens]``: the robot contributes its own scans to KONSENS, tagged with its pose
+    (``docs/daemon.md``, "Contributions"); off by default."""
+
+    enabled: bool = False
+    address: str = "127.0.0.1:7447"  # HOST:PORT
+    token: str = ""
+    token_file: str = ""  # first line: the token (wins over ``token``)
+    tls: bool = False
+    ca_file: str = ""  # "": the system's CAs
+    server_name: str = ""  # "": the host of ``address``
+    send: Literal["converged", "all"] = "converged"  # which scans go
+    min_interval_s: float = 0.0  # at most one scan per this many seconds (0: every one)
+    outbox_max_bytes: int = 20_000_000
+    window: int = 32
+    connect_timeout_s: float = 5.0
+    ack_timeout_s: float = 10.0
+    backoff_s: float = 0.5
+    backoff_max_s: float = 60.0
+
+
+@dataclass(frozen=True, slots=True)
 class Config:
     """The whole configuration of ``haskond run``."""
 
@@ -199,6 +223,7 @@ class Config:
     state: StateConfig = field(default_factory=StateConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    konsens: KonsensConfig = field(default_factory=KonsensConfig)
 
 
 @dataclass(frozen=True, slots=True)
@@ -221,6 +246,7 @@ _SECTIONS: dict[str, type] = {
     "state": StateConfig,
     "record": RecordConfig,
     "log": LogConfig,
+    "konsens": KonsensConfig,
 }
 
 RELOADABLE = frozenset(
@@ -262,9 +288,32 @@ _POSITIVE = {
     "state.max_age_s",
     "record.max_bytes",
     "record.keep",
+    "konsens.window",
+    "konsens.connect_timeout_s",
+    "konsens.ack_timeout_s",
+    "konsens.backoff_s",
+    "konsens.backoff_max_s",
 }
-_MIN = {"wifi.scan_interval_s": 0.1, "wifi.max_scan_age_ms": 0}
+_MIN = {
+    "wifi.scan_interval_s": 0.1,
+    "wifi.max_scan_age_ms": 0,
+    "map.refresh_s": 0,
+    "konsens.min_interval_s": 0,
+    "konsens.outbox_max_bytes": 65536,
+}
 _CHOICES = {"mqtt.qos": (0, 1, 2)}
+
+
+def parse_host_port(text: str, key: str = "address", any_port: bool = False) -> tuple[str, int]:
+    """``HOST:PORT`` (``[v6]:PORT`` for IPv6) -> (host, port); ConfigError naming ``key``.
+    ``any_port`` admits port 0 (bind: any free port)."""
+    host, sep, port = text.rpartition(":")
+    low = 0 if any_port else 1
+    if not sep or not host or not port.isdigit() or not low <= int(port) < 65536:
+        raise ConfigError(f"{key}: expected HOST:PORT, got {text!r}")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    return host, int(port)
 
 
 def parse_mqtt_url(url: str, key: str = "mqtt.url") -> MqttEndpoint:
@@ -458,6 +507,19 @@ def _check_whole(cfg: Config, name: str, merged: Values) -> None:
         raise ConfigError(f"{name}: mqtt.reconnect_max_s must be >= mqtt.reconnect_min_s")
     if (mq.cert_file == "") != (mq.key_file == ""):
         raise ConfigError(f"{name}: mqtt.cert_file and mqtt.key_file go together")
+    k = cfg.konsens
+    if k.enabled:
+        try:
+            parse_host_port(k.address, "konsens.address")
+        except ConfigError as err:
+            raise ConfigError(f"{_blame(merged, 'konsens.address', name)}: {err}") from None
+        if not NODE_ID.fullmatch(cfg.robot.id):
+            raise ConfigError(
+                f"{_blame(merged, 'robot.id', name)}: robot.id {show(cfg.robot.id)} is not a "
+                "KONSENS node id ([A-Za-z0-9][A-Za-z0-9._:@-]*), needed with konsens.enabled"
+            )
+    if k.backoff_max_s < k.backoff_s:
+        raise ConfigError(f"{name}: konsens.backoff_max_s must be >= konsens.backoff_s")
     if cfg.wifi.iface and any(c.isspace() for c in cfg.wifi.iface):
         where = _blame(merged, "wifi.iface", name)
         raise ConfigError(f"{where}: wifi.iface: {show(cfg.wifi.iface)} has whitespace")

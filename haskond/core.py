@@ -31,7 +31,7 @@ import logging
 import math
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -43,7 +43,7 @@ from haskond.filter import ParticleFilter
 from haskond.odometry import DiffDrive, RobotGeometry, compose
 from haskond.pose import Pose
 from haskond.radiomap import RadioMap
-from haskond.wifi import Scan, scan_from_iw
+from haskond.wifi import BSS, Scan, scan_from_iw
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,10 @@ class PoseRecord:
     record published after an odometry-only prediction); ``scan_aps`` the APs with a fresh
     dBm reading in the scan, ``matched_aps`` those the radio map knows (0 after an
     odometry-only prediction), ``truth`` the latest ground truth ``(x_m, y_m, theta_rad)``
-    when recent enough, else None.
+    when recent enough, else None. A record of a scan also carries the scan's fresh
+    readings (``scan``: one record per BSSID, as applied) and the estimate at ``t_meas_s``
+    (``meas_pose``, before the pending odometry): what a contribution to KONSENS sends
+    (``haskond.contrib``); neither is written by :meth:`to_dict` nor compared.
     """
 
     t_s: float
@@ -87,6 +90,8 @@ class PoseRecord:
     matched_aps: int
     truth: tuple[float, float, float] | None = None
     t_meas_s: float | None = None
+    scan: Scan | None = field(default=None, repr=False, compare=False)
+    meas_pose: Pose | None = field(default=None, repr=False, compare=False)
 
     def error_m(self) -> float | None:
         """Distance from the estimate to the truth, metres; None without truth."""
@@ -491,7 +496,12 @@ class Localizer:
         self._advance_to(t_meas)
         self.filter.update(rss)
         self._last_scan_t = event.t_s
-        return [self._record(event.t_s, len(rss), len(matched), t_meas)]
+        applied: dict[str, BSS] = {}  # the record of each BSSID the update used
+        for b in scan.bss:
+            if b.bssid in rss and b.signal_dbm == rss[b.bssid]:
+                applied.setdefault(b.bssid, b)
+        fresh = replace(scan, bss=tuple(applied.values()))
+        return [self._record(event.t_s, len(rss), len(matched), t_meas, fresh)]
 
     def _stale(self, why: str, t_s: float) -> None:
         """A stale scan, skipped: logged once at the start of a spell of them."""
@@ -543,7 +553,12 @@ class Localizer:
     # -- output -----------------------------------------------------------------------------
 
     def _record(
-        self, t_s: float, scan_aps: int, matched_aps: int, t_meas_s: float | None
+        self,
+        t_s: float,
+        scan_aps: int,
+        matched_aps: int,
+        t_meas_s: float | None,
+        scan: Scan | None = None,
     ) -> PoseRecord:
         truth = self._truth
         pair: tuple[float, float, float] | None = None
@@ -553,7 +568,8 @@ class Localizer:
         self.core_stats.records += 1
         self._last_estimate = self.filter.estimate()
         pose = ahead(self._last_estimate, self.pending_motion, self.map.bounds)
-        return PoseRecord(t_s, pose, scan_aps, matched_aps, pair, t_meas_s)
+        meas_pose = None if scan is None else self._last_estimate
+        return PoseRecord(t_s, pose, scan_aps, matched_aps, pair, t_meas_s, scan, meas_pose)
 
 
 def between(a: Motion, b: Motion) -> Motion:

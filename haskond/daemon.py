@@ -8,7 +8,9 @@
 * :class:`~haskond.statestore.StateWriter`: the persisted pose in the state directory;
 * :class:`~haskond.mapsource.MapLoader`: map loads (SIGHUP, retry) off the loop;
 * :mod:`haskond.health`: the counters, the localisation state, the health fields;
-* :class:`~haskond.recorder.RotatingRecorder`: the session log of the consumed events.
+* :class:`~haskond.recorder.RotatingRecorder`: the session log of the consumed events;
+* :class:`~haskond.contrib.Contributions` (``[konsens]``): the robot's scans, tagged with
+  its pose, to KONSENS through the durable outbox (the loop only hands records over).
 
 The core loop (the caller's thread, :meth:`Daemon.run`) takes items in order, records the
 events (``--record``), feeds them to :class:`~haskond.core.Localizer`, publishes poses, and
@@ -34,6 +36,7 @@ from typing import Any
 
 from haskond import __version__
 from haskond.config import Config, changed_keys, parse_config
+from haskond.contrib import Contributions
 from haskond.core import Localizer, PoseRecord
 from haskond.errors import ConfigError, SessionLogError
 from haskond.events import DskBytes, Event, MapSwap, PoseReset
@@ -130,6 +133,7 @@ class Daemon:
             cfg, stats=self.stats, clock=clock, offset_s=0.0, on_inbound=self._on_mqtt_message
         )
         self.recorder: RotatingRecorder | None = None
+        self.contrib: Contributions | None = None
         self.started_from = "global"
         self.localization = LocalizationState()
         self._last_odom_t: float | None = None
@@ -220,6 +224,9 @@ class Daemon:
             map_resolver=self._map_swapped_in,
         )
         restart = self._restart_belief()
+        if cfg.konsens.enabled:
+            self.contrib = Contributions(cfg, self.offset_s)
+            self.contrib.start()
         release_memory()
         if cfg.record.file:
             self.recorder = self._open_recorder()
@@ -379,6 +386,8 @@ class Daemon:
         if rec.pose.converged:
             self._last_converged = rec
         self.publisher.filter_pose(rec.pose, rec.t_s, rec.matched_aps, self._health)
+        if self.contrib is not None:
+            self.contrib.offer(rec)
 
     def _apply_initial_pose(self, msg: _InitialPoseMsg) -> None:
         """An ``initialpose`` message: applied, or a counted rejection with its reason in
@@ -464,6 +473,8 @@ class Daemon:
         if self._reload.is_set():
             self._reload.clear()
             self._do_reload()
+        if self.maps.refresh(now, self.cfg.map.refresh_s):
+            self.stats.map_refreshes += 1
         result = self.maps.take(now)
         if result is not None:
             self._apply_map(result)
@@ -502,6 +513,7 @@ class Daemon:
             "ess": loc.filter.ess,
             "pose_rate_hz": self.publisher.rate.hz(now),
             "started_from": self.started_from,
+            "konsens": None if self.contrib is None else self.contrib.snapshot(),
             "counters": {
                 **asdict(self.stats),
                 "serial_reconnects": link.reconnects if link else 0,
@@ -644,6 +656,8 @@ class Daemon:
             if not self.state_writer.close(final):
                 log.warning("the pose is still being written (slow storage); not waiting")
         self.publisher.stop(self._wall() if publish else None)
+        if self.contrib is not None:
+            self.contrib.stop()
         if self.recorder is not None:
             self.recorder.close()
         log.info(

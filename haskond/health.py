@@ -33,6 +33,7 @@ class DaemonStats:
     initialposes_retained_skipped: int = 0  # retained copies of a pose applied before
     map_reloads: int = 0  # maps swapped in
     map_reload_failures: int = 0
+    map_refreshes: int = 0  # timed loads of map.refresh_s started
     reload_requests: int = 0
     persisted: int = 0
     persist_failures: int = 0

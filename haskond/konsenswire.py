@@ -14,6 +14,7 @@ these names. ``docs/konsens-protocol.md`` is the reference.
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from typing import Any, Final
 
@@ -24,6 +25,7 @@ __all__ = [
     "ERROR_CODES",
     "MAX_LINE_BYTES",
     "MAX_READINGS",
+    "NODE_ID",
     "PROTOCOL_VERSION",
     "RESEND_LATER",
     "RSS_MAX_DBM",
@@ -44,6 +46,7 @@ MAX_LINE_BYTES: Final = 64 * 1024  # default line limit, newline excluded
 MAX_READINGS: Final = 1000
 RSS_MIN_DBM: Final = -120.0
 RSS_MAX_DBM: Final = 0.0
+NODE_ID: Final = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:@-]{0,63}")  # a node id KONSENS takes
 
 # Error codes: the first three say a resend cannot help, the last two say resend later.
 DO_NOT_RESEND: Final = frozenset({"invalid", "too_large", "unauthorized"})
@@ -64,12 +67,15 @@ class ProtocolError(ValueError):
 
 @dataclass(frozen=True, slots=True)
 class Position:
-    """Where the node stood: ``x``, ``y`` in m in map ``map``'s frame, on ``floor``."""
+    """Where the node stood: ``x``, ``y`` in m in map ``map``'s frame, on ``floor``;
+    ``cov`` ``(var_x, cov_xy, var_y)`` in m² when the position is an estimate (a robot's
+    pose), None when it is known (a fixed node, a survey point)."""
 
     x: float
     y: float
     floor: int
     map: str
+    cov: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,6 +139,8 @@ def message_to_dict(m: NodeMessage) -> dict[str, Any]:
     if m.pos is not None:
         p = m.pos
         d["pos"] = {"x": p.x, "y": p.y, "floor": p.floor, "map": p.map}
+        if p.cov is not None:
+            d["pos"]["cov"] = list(p.cov)
     if m.tech == "bt":
         d["readings"] = [{"mac": r.mac, "rss": r.rss} for r in m.readings]
     else:

@@ -228,6 +228,7 @@ class MapSource:
         self.load_wanted = False  # a (re)load to start as soon as none is under way
         self._for_reload = False  # the wanted load is a SIGHUP's: it answers reload.json
         self._nonce: tuple[str | None] | None = None  # the running load's request
+        self._next_refresh: float | None = None  # map.refresh_s: the next timed load
 
     def first(self, cfg: Config) -> RadioMap:
         """The start-up map: from its source, else (MongoDB unreachable) the cached last good
@@ -260,6 +261,21 @@ class MapSource:
         self._retry_at = None
         self.load_wanted = True
         self._for_reload = True
+
+    def refresh(self, now: float, refresh_s: float) -> bool:
+        """``map.refresh_s``: every ``refresh_s`` seconds (0: never) a load as a SIGHUP's
+        (through :meth:`take` and the daemon's swap, the pose kept), without the config
+        re-read and the ``reload.json`` answer. True when one became due now."""
+        if refresh_s <= 0:
+            self._next_refresh = None
+            return False
+        if self._next_refresh is None:
+            self._next_refresh = now + refresh_s
+        if now < self._next_refresh:
+            return False
+        self._next_refresh = now + refresh_s
+        self.load_wanted = True
+        return True
 
     def take(self, now: float) -> MapResult | None:
         """The loop's tick: a due retry becomes a wanted load; the finished load's result."""

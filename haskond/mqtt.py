@@ -91,12 +91,13 @@ class MqttStats:
     callback_errors: int = 0  # exceptions caught in a paho callback (never raised into paho)
 
 
-def read_secret(path: str) -> str:
-    """The first line of a secret file (the password; never logged). ConfigError if unreadable."""
+def read_secret(path: str, key: str = "mqtt.password_file") -> str:
+    """The first line of a secret file (a password or token; never logged). ConfigError
+    naming ``key`` if unreadable."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as err:
-        raise ConfigError(f"mqtt.password_file: cannot read {path}: {err.strerror}") from None
+        raise ConfigError(f"{key}: cannot read {path}: {err.strerror}") from None
     return text.splitlines()[0] if text else ""
 
 

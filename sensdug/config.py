@@ -16,6 +16,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from haskond.config import parse_host_port
 from haskond.configspec import TableParser, build_section, load_toml, merge_sources
 from haskond.errors import ConfigError
 from sensdug.protocol import MAX_LINE_BYTES, Position
@@ -27,18 +28,6 @@ __all__ = [
     "parse_konsens_config",
     "parse_sensdug_config",
 ]
-
-
-def parse_host_port(text: str, key: str = "address", any_port: bool = False) -> tuple[str, int]:
-    """``HOST:PORT`` (``[v6]:PORT`` for IPv6) -> (host, port); ConfigError naming ``key``.
-    ``any_port`` admits port 0 (bind: any free port)."""
-    host, sep, port = text.rpartition(":")
-    low = 0 if any_port else 1
-    if not sep or not host or not port.isdigit() or not low <= int(port) < 65536:
-        raise ConfigError(f"{key}: expected HOST:PORT, got {text!r}")
-    if host.startswith("[") and host.endswith("]"):
-        host = host[1:-1]
-    return host, int(port)
 
 
 @dataclass(frozen=True, slots=True)

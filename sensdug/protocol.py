@@ -73,13 +73,14 @@ FREQ_MAX_MHZ: Final = 100_000  # 60 GHz band tops out near 70 GHz
 T_MIN_S: Final = 946_684_800.0  # 2000-01-01: a node without a set clock is refused
 MAX_FUTURE_S: Final = 300.0  # default: a node's clock may run this far ahead
 MAX_ABS_COORD_M: Final = 1e6
+MAX_COV_M2: Final = 1e12  # pos.cov entries: (1e6 m)², the coordinates' own bound
 TECHS: Final = ("wifi", "bt")
 
 _MAC = re.compile(r"[0-9a-f]{2}(?::[0-9a-f]{2}){5}")
 _NODE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:@-]*")
 _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 _MESSAGE_KEYS = frozenset({"v", "msg_id", "node", "tech", "t", "pos", "readings", "token"})
-_POS_KEYS = frozenset({"x", "y", "floor", "map"})
+_POS_KEYS = frozenset({"x", "y", "floor", "map", "cov"})
 _WIFI_KEYS = frozenset({"mac", "rss", "freq", "ssid"})
 _BT_KEYS = frozenset({"mac", "rss"})
 
@@ -203,7 +204,22 @@ def _position(d: object, msg_id: str) -> Position:
     if abs(floor) > 1000:
         raise _invalid("pos.floor beyond +-1000", msg_id)
     map_id = _text(d["map"], "pos.map", MAX_MAP_CHARS, msg_id)
-    return Position(x, y, floor, map_id)
+    cov = None if d.get("cov") is None else _position_cov(d["cov"], msg_id)
+    return Position(x, y, floor, map_id, cov)
+
+
+def _position_cov(v: object, msg_id: str) -> tuple[float, float, float]:
+    """``pos.cov`` ``[var_x, cov_xy, var_y]`` (m²): finite, bounded, positive semidefinite."""
+    if not isinstance(v, list) or len(v) != 3:
+        raise _invalid("pos.cov must be [var_x, cov_xy, var_y]", msg_id)
+    vx, cxy, vy = (_finite(c, f"pos.cov[{i}]", msg_id) for i, c in enumerate(v))
+    if max(abs(vx), abs(cxy), abs(vy)) > MAX_COV_M2:
+        raise _invalid(f"pos.cov beyond {MAX_COV_M2:g} m²", msg_id)
+    if vx < 0 or vy < 0:
+        raise _invalid("pos.cov: var_x and var_y must be >= 0", msg_id)
+    if cxy * cxy > vx * vy:
+        raise _invalid("pos.cov is not positive semidefinite (cov_xy² > var_x·var_y)", msg_id)
+    return (vx, cxy, vy)
 
 
 def _message(

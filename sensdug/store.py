@@ -46,6 +46,8 @@ def to_document(m: NodeMessage, received_t: float) -> dict[str, Any]:
     if m.pos is not None:
         p = m.pos
         doc["pos"] = {"x": p.x, "y": p.y, "floor": p.floor, "map": p.map}
+        if p.cov is not None:  # an estimated position (a robot's pose): as given
+            doc["pos"]["cov"] = list(p.cov)
     doc["n_readings"] = len(m.readings)
     if m.tech == "bt":
         doc["readings"] = [{"mac": r.mac, "rss": r.rss} for r in m.readings]
