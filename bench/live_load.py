@@ -17,6 +17,11 @@ scan of 30 APs (``bench.synthetic.grid_world(21, 30)``: 441 landmarks 0.5 m apar
 
 The window starts after ``--warmup`` s (the first poses; global localisation) and lasts
 ``--duration`` s (default 60).
+
+``--contrib``: contributions on (``[konsens]`` with ``send = "all"``, every scan) toward a
+real ``konsens serve`` process on an nx-27017 started for the run (or ``--mongo URI``);
+``contrib`` then gives the scans KONSENS stored from the robot. The KONSENS and MongoDB
+processes are not counted in ``cpu_percent`` (they are the server's).
 """
 
 from __future__ import annotations
@@ -93,6 +98,33 @@ class PoseSink:
 
 
 def measure(args: argparse.Namespace) -> dict[str, Any]:
+    if not args.contrib:
+        return _measure(args, "")
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+    import pymongo
+    from realparts_mongo import MongoServer
+
+    from bench.konsens_ingest import start_konsens
+
+    server = MongoServer(args.mongo, use_env=False) if args.mongo else MongoServer(use_env=False)
+    with server:
+        konsens, port = start_konsens(server.uri, "bench_live_contrib")
+        try:
+            section = f'[konsens]\nenabled = true\naddress = "127.0.0.1:{port}"\nsend = "all"\n'
+            r = _measure(args, section)
+        finally:
+            konsens.terminate()
+            konsens.wait(10)
+        with pymongo.MongoClient(server.uri) as c:
+            docs = c["bench_live_contrib"]["RFKON_MB_WiFi"]
+            r["contrib"] = {
+                "stored": docs.count_documents({"node": "load"}),
+                "with_cov": docs.count_documents({"node": "load", "pos.cov": {"$exists": True}}),
+            }
+    return r
+
+
+def _measure(args: argparse.Namespace, konsens_section: str) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="live_load_") as tmp:
         work = Path(tmp)
         broker = Mosquitto(work / "broker").start()
@@ -122,7 +154,7 @@ particles = {args.particles}
 url = "{broker.url}"
 [state]
 dir = "{work / "state"}"
-"""
+{konsens_section}"""
         )
         dsk.start(t0)
         sink = PoseSink(broker.port, "rfkon/load/pose")
@@ -177,6 +209,7 @@ dir = "{work / "state"}"
                 "dsk_rate_hz": args.rate_hz,
                 "latency_samples": len(lat_ms),
                 "rss_mb_every_5s": [round(v, 1) for v in samples],
+                "contributions": bool(konsens_section),
             },
         }
 
@@ -189,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--aps", type=int, default=30)
     p.add_argument("--scan-interval", type=float, default=2.0)
     p.add_argument("--rate-hz", type=float, default=50.0, help="DSK frame rate")
+    p.add_argument("--contrib", action="store_true", help="contributions on, to a KONSENS")
+    p.add_argument("--mongo", help="with --contrib: MongoDB URI (default: an nx-27017)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
     r = measure(args)
@@ -201,6 +236,11 @@ def main(argv: list[str] | None = None) -> int:
     lat = r["latency_ms"]
     print(f"  latency        p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms (p99 <= 20 ms)")
     print(f"  poses          {r['poses']}")
+    if "contrib" in r:
+        c = r["contrib"]
+        print(
+            f"  contributions  {c['stored']} scans stored by KONSENS ({c['with_cov']} with pos.cov)"
+        )
     return 0
 
 
