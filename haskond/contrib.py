@@ -53,7 +53,7 @@ class ContribStats(SenderStats):
     skipped_unconverged: int = 0  # not sent: konsens.send = "converged", pose not converged
     skipped_interval: int = 0  # not sent: within konsens.min_interval_s of the last one
     handoff_dropped: int = 0  # oldest records dropped: the writer thread fell behind
-    queued: int = 0  # messages put into the outbox
+    put: int = 0  # messages put into the outbox
     not_queued: int = 0  # messages the outbox could not take (disk full, SQLite failure)
     unsendable: int = 0  # records that make no valid message (no readings, non-finite pose)
 
@@ -250,5 +250,5 @@ class Contributions:
         if not queued:
             st.not_queued += 1
             return
-        st.queued += 1
+        st.put += 1
         self.sender.wake()

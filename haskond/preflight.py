@@ -47,7 +47,8 @@ def check_resources(cfg: Config) -> None:
     """Raise ConfigError (naming the key and the path) for the first file or directory of
     ``cfg`` that ``haskond run`` could not use; return None when all are usable. Checks the
     map file (loads it: a malformed map fails here too), ``mqtt.password_file``,
-    ``ca_file``, ``cert_file``, ``key_file``, ``record.file``'s directory and ``state.dir``.
+    ``ca_file``, ``cert_file``, ``key_file``, with contributions ``konsens.token_file`` and
+    ``konsens.ca_file``, ``record.file``'s directory and ``state.dir``.
     Not checked: the serial port and the broker (the daemon waits for both), MongoDB."""
     if cfg.map.file:
         _readable("map.file", cfg.map.file)
@@ -63,6 +64,8 @@ def check_resources(cfg: Config) -> None:
         ("mqtt.ca_file", mq.ca_file),
         ("mqtt.cert_file", mq.cert_file),
         ("mqtt.key_file", mq.key_file),
+        ("konsens.token_file", cfg.konsens.token_file if cfg.konsens.enabled else ""),
+        ("konsens.ca_file", cfg.konsens.ca_file if cfg.konsens.enabled else ""),
     ):
         if path:
             _readable(key, path)
