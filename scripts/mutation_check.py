@@ -211,7 +211,7 @@ MUTATIONS = (
     # --- sensdug ---
     Mutation(
         "outbox-duplicate-bytes-counted",
-        "sensdug/outbox.py",
+        "haskond/outbox.py",
         r"if trim is None:  # already queued\n(\s*)return True",
         r"if trim is None:  # already queued\n\1self._bytes += len(line)\n\1return True",
         "the outbox counts the bytes of an ignored duplicate msg_id (drops an old line early)",
