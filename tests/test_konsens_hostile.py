@@ -109,6 +109,8 @@ def test_clients_that_never_read_their_acks_free_their_slots(
     try:
         good = utf8_line(wifi_doc("\U0001f600" * 128, n=0)) * 200
         hostile += [NonReader(k.port, good, ending) for _ in range(2)]
+        # accepted first (connect() returns before the server's accept is counted)
+        wait_for(lambda: k.stats.connections == 2, what="both clients accepted")
         wait_for(lambda: k.stats.active == 0, what="both slots freed")
         if ending == "half-close":  # (a closing client may reset the socket before it is cut)
             assert k.stats.cut_unread == 2  # cut off: they never left
