@@ -85,6 +85,7 @@ class KonsensStats:
     duplicates: int = 0  # acknowledged ok, already stored
     batches: int = 0  # insert_many calls that returned
     clock_skew: int = 0  # stored with clock_skew_s: the node's clock was ahead of ours
+    clock_unset: int = 0  # stored with clock_unset: the node's clock was never set
     errors: dict[str, int] = field(default_factory=dict)  # error acks by code
     cut_flood: int = 0
     cut_slow: int = 0
@@ -166,6 +167,14 @@ class _Batcher:
                         " (clock_skew_s); check NTP on both",
                         m.node,
                         doc["clock_skew_s"],
+                    )
+            if "clock_unset" in doc:
+                self._stats.clock_unset += 1
+                if self._stats.clock_unset == 1:
+                    log.warning(
+                        "node %s's clock was never set (t before 2000): storing its scans"
+                        " flagged (clock_unset, received_t is KONSENS's time); check its NTP",
+                        m.node,
                     )
             self.pending_bytes += cost
             self._pending.append(_Job(doc, m.msg_id, m.tech, cost, fut))

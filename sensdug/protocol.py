@@ -66,6 +66,7 @@ __all__ = [
     "ProtocolError",
     "Reading",
     "clock_skew_s",
+    "clock_unset",
     "decode_ack",
     "decode_line",
     "encode_ack",
@@ -78,7 +79,7 @@ MAX_SSID_CHARS: Final = 256  # decoded SSIDs are <= 32 bytes; escapes make them 
 MAX_MAP_CHARS: Final = 128
 MAX_TOKEN_CHARS: Final = 256
 FREQ_MAX_MHZ: Final = 100_000  # 60 GHz band tops out near 70 GHz
-T_MIN_S: Final = 946_684_800.0  # 2000-01-01: a node without a set clock is refused
+T_MIN_S: Final = 946_684_800.0  # 2000-01-01: before it, the node's clock was never set
 MAX_FUTURE_S: Final = 300.0  # default: a node clock further ahead is flagged (not refused)
 MAX_ABS_COORD_M: Final = 1e6
 MAX_COV_M2: Final = 1e12  # pos.cov entries: (1e6 m)², the coordinates' own bound
@@ -153,9 +154,16 @@ def _check_node(v: object, msg_id: str) -> str:
 
 def _check_t(v: object, msg_id: str) -> float:
     t = _finite(v, "t", msg_id)
-    if t < T_MIN_S:
-        raise _invalid(f"t {t:.3f} is before 2000-01-01: the node's clock is not set", msg_id)
+    if t < 0:
+        raise _invalid(f"t {t:.3f} is before 1970: not a Unix time", msg_id)
     return t
+
+
+def clock_unset(t: float) -> bool:
+    """True when a scan time ``t`` (Unix s) is before 2000-01-01: the node's clock was never
+    set (a board without a real-time clock before NTP). The scan is stored flagged
+    (``clock_unset``), never refused: its readings are good, only its time is not."""
+    return t < T_MIN_S
 
 
 def clock_skew_s(t: float, now_s: float, max_future_s: float = MAX_FUTURE_S) -> float | None:

@@ -29,7 +29,7 @@ from pymongo.errors import (
 from pymongo.write_concern import WriteConcern
 
 from haskond.errors import ConfigError
-from sensdug.protocol import MAX_FUTURE_S, NodeMessage, clock_skew_s
+from sensdug.protocol import MAX_FUTURE_S, NodeMessage, clock_skew_s, clock_unset
 
 __all__ = [
     "COLLECTIONS",
@@ -76,7 +76,8 @@ def to_document(
 ) -> dict[str, Any]:
     """The stored document of ``m``; ``received_t`` is KONSENS's Unix time at receipt.
     ``clock_skew_s`` (s, ``t - received_t``) is added when ``t`` is more than
-    ``max_future_s`` ahead of ``received_t``. The token is never stored."""
+    ``max_future_s`` ahead of ``received_t``; ``clock_unset`` (True) when ``t`` is before
+    2000-01-01 (the node's clock was never set). The token is never stored."""
     doc: dict[str, Any] = {
         "_id": document_id(m.node, m.msg_id),
         "msg_id": m.msg_id,
@@ -89,6 +90,8 @@ def to_document(
     skew = clock_skew_s(m.t, received_t, max_future_s)
     if skew is not None:
         doc["clock_skew_s"] = skew
+    if clock_unset(m.t):
+        doc["clock_unset"] = True
     if m.pos is not None:
         p = m.pos
         doc["pos"] = {"x": p.x, "y": p.y, "floor": p.floor, "map": p.map}

@@ -19,11 +19,13 @@ from sensdug.protocol import (
     ProtocolError,
     Reading,
     clock_skew_s,
+    clock_unset,
     decode_ack,
     decode_line,
     encode_ack,
     encode_line,
 )
+from sensdug.store import to_document
 
 NOW = 1_765_000_000.0  # the receiver's clock in these tests (Unix s)
 
@@ -88,7 +90,7 @@ BAD: list[tuple[Any, str, str]] = [
     (good(node="bad node"), "invalid", "node must match"),
     (good(tech="lora"), "invalid", "tech must be one of"),
     (good(t="now"), "invalid", "t must be a number"),
-    (good(t=12.0), "invalid", "clock is not set"),
+    (good(t=-12.0), "invalid", "not a Unix time"),
     # numbers no float holds, strings no UTF-8 store holds: invalid, never another error
     (good(t=10**400), "invalid", "t is out of range"),
     (good(pos={"x": 10**400, "y": 2, "floor": 0, "map": "m"}), "invalid", "pos.x is out of range"),
@@ -181,6 +183,17 @@ def test_a_valid_surrogate_pair_is_one_character() -> None:
     raw = json.dumps(good(readings=[r])).encode()  # ensure_ascii: "\\ud83d\\ude00"
     assert b"\\ud83d\\ude00" in raw
     assert decode_line(raw).readings[0].ssid == "\U0001f600"
+
+
+def test_a_clock_never_set_is_flagged_not_refused() -> None:
+    """Before: t = 12 s (a board without a real-time clock, before NTP) was ``invalid``, a
+    do-not-resend code, so SensDug deleted a good scan."""
+    m = decode_line(line(good(t=12.0)))
+    assert m.t == 12.0 and clock_unset(m.t)
+    assert not clock_unset(NOW)
+    doc = to_document(m, received_t=NOW)
+    assert doc["clock_unset"] is True and doc["received_t"] == NOW
+    assert "clock_unset" not in to_document(decode_line(line(good())), received_t=NOW)
 
 
 def test_a_clock_ahead_is_flagged_not_refused() -> None:
