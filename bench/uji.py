@@ -86,16 +86,17 @@ class Samples:
         return {self.bssids[j]: float(values[j]) for j in heard}
 
 
-def load_set(name: str, data_dir: Path = DATA_DIR) -> Samples:
-    """Read set ``name`` (e.g. ``"trn01"``, ``"tst04"``) from ``data_dir``.
+def load_set(name: str, data_dir: Path = DATA_DIR, suffix: str = ".csv") -> Samples:
+    """Read set ``name`` (e.g. ``"trn01"``, ``"tst04"``) from ``data_dir``; ``suffix``
+    ``".csv.gz"`` reads the long-term copy's compressed files.
 
     Raises ``ValueError`` when the four files disagree on the number of rows or the
     coordinates file does not have three columns.
     """
-    rss = np.loadtxt(data_dir / f"{name}rss.csv", delimiter=",", dtype=np.float64, ndmin=2)
-    crd = np.loadtxt(data_dir / f"{name}crd.csv", delimiter=",", dtype=np.float64, ndmin=2)
-    tms = np.loadtxt(data_dir / f"{name}tms.csv", dtype=np.int64, ndmin=1)
-    ids = np.loadtxt(data_dir / f"{name}ids.csv", dtype=np.int64, ndmin=1)
+    rss = np.loadtxt(data_dir / f"{name}rss{suffix}", delimiter=",", dtype=np.float64, ndmin=2)
+    crd = np.loadtxt(data_dir / f"{name}crd{suffix}", delimiter=",", dtype=np.float64, ndmin=2)
+    tms = np.loadtxt(data_dir / f"{name}tms{suffix}", dtype=np.int64, ndmin=1)
+    ids = np.loadtxt(data_dir / f"{name}ids{suffix}", dtype=np.int64, ndmin=1)
     if crd.shape[1] != 3:
         raise ValueError(f"{name}crd.csv: expected 3 columns (x, y, floor), got {crd.shape[1]}")
     n = rss.shape[0]

@@ -1,0 +1,577 @@
+"""Radio maps brought up to date from positioned scans, without a new survey.
+
+[P] pure: KONSENS messages (dicts, or JSON lines) in, a new :class:`RadioMap` out. The I/O
+shells are ``haskond map update`` (``haskond.cli_map``) and the MongoDB reader
+(``haskond.mapstore.read_scan_documents``). The loop and its rules, for an operator:
+``docs/map-maintenance.md``; the format of the messages: ``docs/konsens-protocol.md``.
+
+Three kinds of scan, told apart by their position:
+
+* **exact** (``pos`` without ``cov``): a survey scan or a fixed SensDug node. Weight 1.
+* **robot** (``pos.cov`` = ``[var_x, cov_xy, var_y]`` m²): a robot's scan at its own pose
+  estimate. Weight ``robot_weight * s² / (s² + sigma²)`` with ``s`` the landmark spacing and
+  ``sigma² = (var_x + var_y) / 2``; zero when ``sigma > robot_max_sigma_factor * s`` (a
+  robot that does not know where it is writes nothing).
+* anything without ``pos`` is not map data (counted, skipped).
+
+Why the update cannot run away with its own errors (a naive blend of a robot's scans at its
+own estimates made a map that agreed with itself and was wrong):
+
+* the base map is a **prior** per landmark with an effective sample count capped at
+  ``prior_scans_cap``, so new data moves it, but a few scans cannot overwrite it;
+* **level following is per AP and robust**: the shift of an AP is the weighted *median*,
+  across the landmarks whose scans heard it, of (observed - map) — one wrong pose cannot move
+  a landmark, only a change seen at many landmarks (or by a fixed node, which is trusted
+  ``node_trust`` times more) moves the AP's whole column; it is capped at ``max_shift_db``;
+* robot scans move a landmark's own value only with ``robot_local_weight`` of their weight,
+  and no update moves one value by more than ``max_local_move_db`` beyond the AP's shift;
+* an AP is **retired** when the scans that should have heard it (the sum of their weights
+  times the map's detection rate there) expected at least ``retire_min_expected``
+  detections and got fewer than ``retire_ratio`` of them; otherwise the detection rate of
+  each landmark decays with the scans that did not hear it;
+* a **new AP** enters from exact scans, or from robot scans when their weights sum to at
+  least ``new_ap_min_weight`` over at least ``new_ap_min_landmarks`` landmarks.
+
+Receiver offset hook (issue 14 §3): ``offsets_db`` maps a node id to the dB its receiver
+reads above the map's (the filter's ``rss_offset_db`` estimate); it is subtracted from that
+node's robot readings before anything else.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from haskond.errors import HaskondError, RadioMapError
+from haskond.radiomap import RSS_MAX_DBM, RSS_MIN_DBM, RadioMap, is_bssid, normalize_bssid
+
+
+class ScanFormatError(HaskondError, ValueError):
+    """A stored or sent KONSENS message is not a usable positioned scan (says why)."""
+
+
+@dataclass(frozen=True, slots=True)
+class PositionedScan:
+    """One scan at a position: ``readings`` bssid -> dBm (the strongest per AP).
+
+    ``cov_m2`` is ``(var_x, cov_xy, var_y)`` m² for a position that is an estimate (a
+    robot's pose), None for an exact one (survey, fixed node).
+    """
+
+    node: str
+    t_s: float
+    x_m: float
+    y_m: float
+    floor: int
+    map_id: str
+    readings: Mapping[str, float]
+    cov_m2: tuple[float, float, float] | None = None
+
+    @property
+    def exact(self) -> bool:
+        """True for a surveyed or fixed-node position (no covariance)."""
+        return self.cov_m2 is None
+
+
+@dataclass(slots=True)
+class ReadStats:
+    """What reading messages skipped (counts); ``errors`` holds the first few reasons."""
+
+    messages: int = 0
+    scans: int = 0
+    without_pos: int = 0
+    malformed: int = 0
+    readings_malformed: int = 0
+    errors: list[str] = field(default_factory=list)
+
+    MAX_ERRORS = 5
+
+    def error(self, where: str, why: str) -> None:
+        self.malformed += 1
+        if len(self.errors) < self.MAX_ERRORS:
+            self.errors.append(f"{where}: {why}")
+
+
+def _number(value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ScanFormatError(f"{what} is not a finite number: {value!r}")
+    return float(value)
+
+
+def scan_from_message(
+    doc: Mapping[str, Any], stats: ReadStats | None = None
+) -> PositionedScan | None:
+    """The positioned scan of one KONSENS message (the wire format, or KONSENS' stored
+    document: ``_id`` and extra fields are ignored), or None when it has no ``pos``.
+
+    A malformed reading (no MAC address, RSS outside -120..0 dBm) is skipped and counted
+    in ``stats.readings_malformed``; an AP read twice keeps its strongest value.
+
+    Raises:
+        ScanFormatError: not an object, or ``pos``/``node``/``t``/``readings``/``cov``
+            malformed.
+    """
+    if not isinstance(doc, Mapping):
+        raise ScanFormatError("a message must be a JSON object")
+    pos = doc.get("pos")
+    if pos is None:
+        return None
+    if not isinstance(pos, Mapping):
+        raise ScanFormatError("pos must be an object")
+    node = doc.get("node")
+    if not isinstance(node, str) or not node:
+        raise ScanFormatError("node must be a non-empty string")
+    t_s = _number(doc.get("t"), "t")
+    x_m, y_m = _number(pos.get("x"), "pos.x"), _number(pos.get("y"), "pos.y")
+    floor = pos.get("floor")
+    if isinstance(floor, bool) or not isinstance(floor, int):
+        raise ScanFormatError(f"pos.floor must be an integer, got {floor!r}")
+    map_id = pos.get("map")
+    if not isinstance(map_id, str):
+        raise ScanFormatError(f"pos.map must be a string, got {map_id!r}")
+    cov: tuple[float, float, float] | None = None
+    if pos.get("cov") is not None:
+        raw = pos["cov"]
+        if not isinstance(raw, list | tuple) or len(raw) != 3:
+            raise ScanFormatError("pos.cov must be [var_x, cov_xy, var_y] (m²)")
+        vx, cxy, vy = (_number(v, "pos.cov") for v in raw)
+        if vx < 0 or vy < 0 or cxy * cxy > vx * vy * (1 + 1e-9):
+            raise ScanFormatError(f"pos.cov {list(raw)} is not a covariance")
+        cov = (vx, cxy, vy)
+    readings = doc.get("readings")
+    if not isinstance(readings, list):
+        raise ScanFormatError("readings must be a list")
+    rss: dict[str, float] = {}
+    for r in readings:
+        mac = r.get("mac") if isinstance(r, Mapping) else None
+        value = r.get("rss") if isinstance(r, Mapping) else None
+        bssid = normalize_bssid(mac) if isinstance(mac, str) else ""
+        if (
+            not is_bssid(bssid)
+            or isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not RSS_MIN_DBM <= value <= RSS_MAX_DBM
+        ):
+            if stats is not None:
+                stats.readings_malformed += 1
+            continue
+        rss[bssid] = max(float(value), rss.get(bssid, -math.inf))
+    return PositionedScan(node, t_s, x_m, y_m, floor, map_id, rss, cov)
+
+
+def read_messages(
+    docs: Iterable[Any], stats: ReadStats | None = None, where: str = "message"
+) -> list[PositionedScan]:
+    """The positioned scans among ``docs`` (dicts); a malformed one is counted in ``stats``
+    with its reason and skipped, a message without ``pos`` is counted and skipped."""
+    st = stats if stats is not None else ReadStats()
+    out: list[PositionedScan] = []
+    for i, doc in enumerate(docs, 1):
+        st.messages += 1
+        try:
+            scan = scan_from_message(doc, st)
+        except ScanFormatError as err:
+            st.error(f"{where} {i}", str(err))
+            continue
+        if scan is None:
+            st.without_pos += 1
+            continue
+        st.scans += 1
+        out.append(scan)
+    return out
+
+
+def read_lines(
+    lines: Iterable[str | bytes], stats: ReadStats | None = None, where: str = "line"
+) -> list[PositionedScan]:
+    """The positioned scans of KONSENS messages, one JSON object a line (blank lines
+    skipped). A line that is not JSON, or not a usable message, is counted and skipped."""
+    st = stats if stats is not None else ReadStats()
+    out: list[PositionedScan] = []
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            doc = json.loads(line)
+        except (ValueError, RecursionError) as err:
+            st.messages += 1
+            st.error(f"{where} {i}", f"not JSON: {str(err)[:80]}")
+            continue
+        out.extend(read_messages([doc], st, where=f"{where} {i}"))
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class UpdateOptions:
+    """Tuning of :func:`update_map` (defaults measured on ``bench/map_aging.py``).
+
+    ``floor`` / ``map_id``: only scans whose ``pos`` names these (None: the scans must all
+    be on one floor and map). ``offsets_db``: node id -> dB its receiver reads above the map,
+    subtracted from that node's robot readings (issue 14 §3 hook).
+    """
+
+    floor: int | None = None
+    map_id: str | None = None
+    prior_scans_cap: float = 12.0  # the base map's evidence per landmark, in scans, at most
+    robot_weight: float = 0.5  # weight of a robot scan with a perfectly known pose
+    robot_max_sigma_factor: float = 1.0  # sigma beyond this x spacing: weight 0
+    robot_local_weight: float = 0.3  # share of a robot scan's weight in a landmark's own value
+    node_trust: float = 10.0  # an exact scan's weight in an AP's shift, x a robot scan's
+    assign_max_factor: float = 0.5  # an exact scan farther than this x spacing is off the map
+    min_shift_db: float = 1.0  # smaller AP shifts are noise: left alone
+    max_shift_db: float = 15.0  # an AP's shift per update, at most
+    shift_prior_weight: float = 3.0  # shrinks a shift seen by little weight towards 0
+    shift_min_landmarks: int = 3  # evidence of an AP's shift needs this many landmarks
+    node_alarm_db: float = 5.0  # ... unless fixed nodes see a change at least this large
+    level_min_cells: int = 20  # (landmark, AP) values needed to shift the whole map
+    local_min_coverage: float = 0.5  # landmark values move only if this share is scanned
+    max_local_move_db: float = 6.0  # one update moves one value at most this far (beyond shift)
+    retire_min_expected: float = 5.0  # detections expected before an AP may be retired
+    retire_ratio: float = 0.1  # retired when fewer than this share of them came
+    new_ap_min_weight: float = 5.0  # robot scans' weight that must hear a new AP
+    new_ap_min_landmarks: int = 2  # ... at this many landmarks
+    new_cell_min_weight: float = 1.0  # a landmark's own weight to give a new value
+    offsets_db: Mapping[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in (
+            "prior_scans_cap",
+            "robot_weight",
+            "robot_max_sigma_factor",
+            "assign_max_factor",
+            "new_cell_min_weight",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise RadioMapError(f"{name} must be > 0, got {value}")
+        for name in ("robot_local_weight", "retire_ratio"):
+            value = getattr(self, name)
+            if not 0 <= value <= 1:
+                raise RadioMapError(f"{name} must be within 0..1, got {value}")
+
+
+@dataclass(frozen=True, slots=True)
+class ApChange:
+    """What an update did to one AP: ``kind`` is ``added``, ``retired`` or ``shifted``;
+    ``shift_db`` the level change applied (0 for the others); ``weight`` the evidence."""
+
+    bssid: str
+    kind: str
+    shift_db: float
+    weight: float
+
+
+@dataclass(frozen=True, slots=True)
+class UpdateStats:
+    """What an update used and left out (counts)."""
+
+    scans_exact: int
+    scans_robot: int
+    scans_weightless: int  # robot scans whose covariance is too large to count
+    scans_off_map: int  # exact scans too far from every landmark, or outside the bounds
+    scans_other_place: int  # scans on another floor or map
+    cells_changed: int  # (landmark, AP) values that moved by more than 0.05 dB or appeared
+    level_shift_db: float  # the shift applied to the whole map (dB)
+    changes: tuple[ApChange, ...]
+
+    def count(self, kind: str) -> int:
+        """How many APs were ``added``, ``retired`` or ``shifted``."""
+        return sum(1 for c in self.changes if c.kind == kind)
+
+
+@dataclass(frozen=True, slots=True)
+class MapUpdate:
+    """The updated map with its statistics."""
+
+    radio_map: RadioMap
+    stats: UpdateStats
+
+
+def robot_weight(cov_m2: tuple[float, float, float], spacing_m: float, o: UpdateOptions) -> float:
+    """The weight (0..``o.robot_weight``) of a robot scan whose pose has covariance
+    ``cov_m2`` (var_x, cov_xy, var_y m²) on a map of landmark spacing ``spacing_m``."""
+    sigma2 = 0.5 * (cov_m2[0] + cov_m2[2])
+    s2 = spacing_m * spacing_m
+    if sigma2 > (o.robot_max_sigma_factor**2) * s2:
+        return 0.0
+    return o.robot_weight * s2 / (s2 + sigma2)
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    order = np.argsort(values, kind="stable")
+    v, w = values[order], weights[order]
+    cum = np.cumsum(w)
+    return float(v[int(np.searchsorted(cum, 0.5 * cum[-1]))])
+
+
+def _choose_place(scans: list[PositionedScan], o: UpdateOptions) -> tuple[int | None, str | None]:
+    if o.floor is not None or o.map_id is not None or not scans:
+        return o.floor, o.map_id
+    places = sorted({(s.map_id, s.floor) for s in scans})
+    if len(places) > 1:
+        listed = ", ".join(f"map {m!r} floor {f}" for m, f in places[:6])
+        raise RadioMapError(
+            f"the scans lie on {len(places)} floors/maps ({listed}); choose one (--floor, --map)"
+        )
+    return places[0][1], places[0][0]
+
+
+def update_map(
+    base: RadioMap, scans: Iterable[PositionedScan], options: UpdateOptions | None = None
+) -> MapUpdate:
+    """``base`` brought up to date by ``scans`` (rules: the module docstring).
+
+    The landmarks stay those of ``base`` (same positions and bounds); APs may be added
+    (sorted after the kept ones) and retired. A scan set that tells nothing (none, or only
+    robot scans with huge covariances) returns a map equal to ``base``.
+
+    Raises:
+        RadioMapError: scans on several floors/maps while ``options`` names neither, or bad
+            options.
+    """
+    o = options if options is not None else UpdateOptions()
+    scans = list(scans)
+    floor, map_id = _choose_place(scans, o)
+    spacing = base.median_spacing_m()
+    xmin, ymin, xmax, ymax = base.bounds
+    n_l, n_a0 = base.n_landmarks, base.n_aps
+    col = base.ap_index()
+    new_cols: dict[str, int] = {}
+    other = off_map = weightless = n_exact = n_robot = 0
+    # per scan: landmark, weight, exact, readings (after the offset hook)
+    used: list[tuple[int, float, bool, Mapping[str, float]]] = []
+    for s in scans:
+        if (floor is not None and s.floor != floor) or (map_id is not None and s.map_id != map_id):
+            other += 1
+            continue
+        if not (xmin <= s.x_m <= xmax and ymin <= s.y_m <= ymax):
+            off_map += 1
+            continue
+        lm = int(base.nearest_landmark([[s.x_m, s.y_m]])[0])
+        if s.cov_m2 is None:
+            d = math.hypot(*(base.positions[lm] - (s.x_m, s.y_m)))
+            if d > o.assign_max_factor * spacing:
+                off_map += 1
+                continue
+            w, readings = 1.0, s.readings
+            n_exact += 1
+        else:
+            w = robot_weight(s.cov_m2, spacing, o)
+            if w <= 0.0:
+                weightless += 1
+                continue
+            offset = o.offsets_db.get(s.node, 0.0)
+            readings = {b: v - offset for b, v in s.readings.items()} if offset else s.readings
+            n_robot += 1
+        for b in readings:
+            if b not in col and b not in new_cols:
+                new_cols[b] = n_a0 + len(new_cols)
+        used.append((lm, w, s.cov_m2 is None, readings))
+    n_a = n_a0 + len(new_cols)
+    allcol = {**col, **new_cols}
+    # sums per landmark (scans) and per (landmark, AP) (detections), exact and robot apart
+    scan_w = np.zeros((2, n_l))  # [exact, robot]
+    det_w = np.zeros((2, n_l, n_a))
+    det_x = np.zeros((2, n_l, n_a))
+    det_xx = np.zeros((2, n_l, n_a))
+    for lm, w, exact, readings in used:
+        k = 0 if exact else 1
+        scan_w[k, lm] += w
+        for b, v in readings.items():
+            j = allcol[b]
+            det_w[k, lm, j] += w
+            det_x[k, lm, j] += w * v
+            det_xx[k, lm, j] += w * v * v
+    if not used:
+        stats = UpdateStats(0, 0, weightless, off_map, other, 0, 0.0, ())
+        return MapUpdate(base, stats)
+
+    mean0 = np.full((n_l, n_a), np.nan)
+    mean0[:, :n_a0] = base.rss
+    std0 = np.full((n_l, n_a), np.nan)
+    if base.std is not None:
+        std0[:, :n_a0] = base.std
+    n_scans0 = (
+        base.n_scans.astype(np.float64)
+        if base.n_scans is not None
+        else np.full(n_l, o.prior_scans_cap)
+    )
+    rate0 = np.zeros((n_l, n_a))
+    if base.count is not None and base.n_scans is not None:
+        rate0[:, :n_a0] = base.count / n_scans0[:, None]
+    else:
+        rate0[:, :n_a0] = np.where(np.isnan(base.rss), 0.0, 1.0)
+    heard0 = ~np.isnan(mean0)
+
+    w_any = det_w[0] + det_w[1]  # (L, A)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        obs_mean = (det_x[0] + det_x[1]) / w_any
+    changes: list[ApChange] = []
+
+    # 1a. one level shift of the whole map (a device or building-wide change): the
+    # weighted median over every (landmark, AP) the scans heard where the map has a value
+    trust_w = o.node_trust * det_w[0] + det_w[1]
+    both = heard0 & (w_any > 0)
+    level = 0.0
+    if np.count_nonzero(both) >= o.level_min_cells:
+        med = _weighted_median((obs_mean - mean0)[both], trust_w[both])
+        if abs(med) >= o.min_shift_db:
+            level = float(np.clip(med, -o.max_shift_db, o.max_shift_db))
+    mean0s = mean0 + level
+    # 1b. per-AP level shift beyond that: weighted median over landmarks of (observed - map)
+    shift = np.zeros(n_a)
+    for j in range(n_a0):
+        ls = np.flatnonzero(both[:, j])
+        if ls.size == 0:
+            continue
+        robot_ls = int(np.count_nonzero(det_w[1, ls, j] > 0))
+        exact_ls = int(np.count_nonzero(det_w[0, ls, j] > 0))
+        resid = obs_mean[ls, j] - mean0s[ls, j]
+        med = _weighted_median(resid, trust_w[ls, j])
+        total = float(det_w[0, ls, j].sum() + det_w[1, ls, j].sum())
+        med *= total / (total + o.shift_prior_weight)
+        # robot evidence must come from several landmarks; a fixed node alone is trusted
+        # for a change large enough to be an alarm (a local difference is smaller)
+        supported = robot_ls + exact_ls >= o.shift_min_landmarks or (
+            exact_ls > 0 and abs(med) >= o.node_alarm_db
+        )
+        if not supported or abs(med) < o.min_shift_db:
+            continue
+        shift[j] = float(np.clip(med, -o.max_shift_db - level, o.max_shift_db - level))
+        changes.append(ApChange(base.bssids[j], "shifted", shift[j] + level, total))
+    shift[:n_a0] += level
+    mean1 = mean0 + shift[None, :]
+
+    # 2. landmark values: the shifted prior blended with the local evidence
+    local_scan_w = scan_w[0] + o.robot_local_weight * scan_w[1]  # (L,)
+    local_det_w = det_w[0] + o.robot_local_weight * det_w[1]  # (L, A)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        local_mean = (det_x[0] + o.robot_local_weight * det_x[1]) / local_det_w
+        local_var = np.maximum(
+            (det_xx[0] + o.robot_local_weight * det_xx[1]) / local_det_w - local_mean**2, 0.0
+        )
+    n0 = np.minimum(n_scans0, o.prior_scans_cap)  # (L,) prior evidence in scans
+    c0 = rate0 * n0[:, None]  # prior detections (effective)
+    seen = local_scan_w > 0
+    n1 = np.where(seen, n0 + local_scan_w, n_scans0)
+    c1 = np.where(seen[:, None], c0 + local_det_w, rate0 * n_scans0[:, None])
+    mean2 = mean1.copy()
+    std2 = std0.copy()
+    # blend where the map had a value and the landmark's scans heard the AP
+    # a landmark fresher than its neighbours attracts every scan: a few fixed nodes
+    # correct levels (above), landmark values move only when the scans cover the map
+    coverage = float(np.count_nonzero(seen)) / n_l
+    local_ok = coverage >= o.local_min_coverage
+    blend = heard0 & (local_det_w > 0) & local_ok
+    c0b = np.where(blend, c0, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        blended = (c0b * mean1 + local_det_w * local_mean) / (c0b + local_det_w)
+        move = np.clip(blended - mean1, -o.max_local_move_db, o.max_local_move_db)
+        mean2 = np.where(blend, mean1 + move, mean2)
+        s0 = np.nan_to_num(std0)
+        var = (
+            c0b * s0**2
+            + local_det_w * local_var
+            + c0b * local_det_w / (c0b + local_det_w) * (blended - mean1) ** 2
+        ) / (c0b + local_det_w)
+        std2 = np.where(blend, np.sqrt(var), std2)
+    # new values: a landmark that had none for the AP and now has enough evidence of it
+    robot_ap_w = det_w[1].sum(axis=0)
+    robot_ap_ls = np.count_nonzero(det_w[1] > 0, axis=0)
+    robot_ok = (robot_ap_w >= o.new_ap_min_weight) & (robot_ap_ls >= o.new_ap_min_landmarks)
+    # an AP new to the map, heard at a single place, would pull every scan that hears it
+    # there (the map says "not heard" everywhere else): it needs several landmarks
+    any_ls = np.count_nonzero(w_any > 0, axis=0)
+    admit = np.ones(n_a, dtype=bool)
+    admit[n_a0:] = any_ls[n_a0:] >= o.new_ap_min_landmarks
+    fresh = (
+        ~heard0
+        & admit[None, :]
+        & ((det_w[0] > 0) | (robot_ok[None, :] & (local_det_w >= o.new_cell_min_weight)))
+        & (local_ok | ~heard0.any(axis=0))[None, :]
+    )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        exact_mean = det_x[0] / det_w[0]
+        exact_std = np.sqrt(np.maximum(det_xx[0] / det_w[0] - exact_mean**2, 0.0))
+        fresh_mean = np.where(robot_ok[None, :], local_mean, exact_mean)
+        fresh_std = np.where(robot_ok[None, :], np.sqrt(local_var), exact_std)
+        # the detection rate of a new value is its own evidence's, not diluted by the
+        # prior's silence (the AP may not have existed then)
+        fresh_rate = local_det_w / local_scan_w[:, None]
+    mean2 = np.where(fresh, fresh_mean, mean2)
+    std2 = np.where(fresh, fresh_std, std2)
+    c1 = np.where(fresh, fresh_rate * n1[:, None], c1)
+
+    # 3. retirement: APs the scans should have heard and did not
+    keep = np.ones(n_a, dtype=bool)
+    all_scan_w = scan_w[0] + scan_w[1]
+    for j in range(n_a0):
+        per_lm = all_scan_w * rate0[:, j]
+        expected = float(per_lm.sum())
+        got = float(w_any[:, j].sum())
+        # silence at one place is a local change (the decay below handles it), not a retirement
+        spread = int(np.count_nonzero(per_lm >= 0.5))
+        if (
+            expected >= o.retire_min_expected
+            and spread >= o.shift_min_landmarks
+            and got < o.retire_ratio * expected
+        ):
+            keep[j] = False
+            changes = [c for c in changes if c.bssid != base.bssids[j]]
+            changes.append(ApChange(base.bssids[j], "retired", 0.0, expected))
+
+    n1_int = np.maximum(np.round(n1), 1.0)
+    count1 = np.minimum(
+        np.round(c1 * (n1_int / np.where(n1 > 0, n1, 1.0))[:, None]), n1_int[:, None]
+    )
+    has = ~np.isnan(mean2)
+    count1 = np.where(has, np.maximum(count1, 0.0), 0.0)
+    # a value whose detections decayed to nothing is no longer heard there
+    gone = has & (count1 < 1.0)
+    mean2[gone] = np.nan
+    std2[gone] = np.nan
+    has &= ~gone
+    keep &= has.any(axis=0)
+    for b, j in new_cols.items():
+        if keep[j]:
+            changes.append(ApChange(b, "added", 0.0, float(w_any[:, j].sum())))
+    for j in range(n_a0):
+        if not keep[j] and not any(
+            c.bssid == base.bssids[j] and c.kind == "retired" for c in changes
+        ):
+            changes.append(ApChange(base.bssids[j], "retired", 0.0, 0.0))
+    if not keep.any():
+        raise RadioMapError("the update would retire every AP: check the scans' floor and map")
+    mean2 = np.clip(mean2, RSS_MIN_DBM, RSS_MAX_DBM)
+    bssids = [*base.bssids, *new_cols]
+    kept = np.flatnonzero(keep)
+    changed = np.where(
+        heard0[:, kept],
+        np.abs(np.nan_to_num(mean2[:, kept] - mean0[:, kept], nan=1.0)) > 0.05,
+        has[:, kept],
+    )
+    radio_map = RadioMap(
+        base.positions,
+        [bssids[j] for j in kept],
+        mean2[:, kept],
+        std=std2[:, kept],
+        count=count1[:, kept],
+        n_scans=n1_int,
+        bounds=base.bounds,
+    )
+    stats = UpdateStats(
+        scans_exact=n_exact,
+        scans_robot=n_robot,
+        scans_weightless=weightless,
+        scans_off_map=off_map,
+        scans_other_place=other,
+        cells_changed=int(np.count_nonzero(changed)),
+        level_shift_db=level,
+        changes=tuple(sorted(changes, key=lambda c: (c.kind, c.bssid))),
+    )
+    return MapUpdate(radio_map, stats)
