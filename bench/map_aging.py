@@ -80,8 +80,9 @@ def _seed(*key: int) -> int:
 def _unix_s(tms: int) -> float:
     """``yyyymmddHHMMSSmmm`` (no zone upstream; read as UTC) -> Unix seconds."""
     text = f"{int(tms):017d}"
-    t = dt.datetime.strptime(text[:14], "%Y%m%d%H%M%S").replace(tzinfo=dt.UTC)
-    return t.timestamp() + int(text[14:]) / 1000.0
+    # a few upstream stamps say second 60: count seconds past the minute, do not parse them
+    t = dt.datetime.strptime(text[:12], "%Y%m%d%H%M").replace(tzinfo=dt.UTC)
+    return t.timestamp() + int(text[12:14]) + int(text[14:]) / 1000.0
 
 
 class Month:

@@ -15,7 +15,7 @@ from haskond.cli_args import Subparsers, positive_int, unix_time_arg
 def add_parser(sub: Subparsers) -> None:
     m = sub.add_parser(
         "map",
-        help="build radio maps (from KONSENS' MongoDB or a CSV survey) and report on them",
+        help="build radio maps (from KONSENS' MongoDB or a CSV survey), update and report on them",
         description="Radio maps: build one from the positioned scans KONSENS stored, import "
         "a CSV survey, or report on a map file (docs/map-building.md, docs/radio-map.md).",
     )
@@ -74,6 +74,50 @@ def add_parser(sub: Subparsers) -> None:
         help="print the report as one JSON object (default: readable text)",
     )
     r.set_defaults(func=_cmd_map_report)
+    u = msub.add_parser(
+        "update",
+        help="bring a radio map up to date from positioned scans (no new survey)",
+        description="Blend positioned scans into BASE: surveyed and fixed-node scans (exact "
+        "positions) and robots' scans (pos.cov: weighed by their covariance against the "
+        "landmark spacing). Learns new APs, retires APs no longer heard, follows APs whose "
+        "level changed (docs/map-maintenance.md).",
+    )
+    u.add_argument("base", metavar="BASE", help="the radio map JSON to update")
+    u.add_argument("--out", required=True, metavar="NEW", help="updated radio map JSON to write")
+    src = u.add_mutually_exclusive_group(required=True)
+    src.add_argument(
+        "--scans",
+        action="append",
+        metavar="FILE",
+        help="KONSENS messages, one JSON object a line (repeatable; '-' = stdin)",
+    )
+    src.add_argument("--mongo", metavar="URI", help="read the stored messages from MongoDB")
+    u.add_argument("--db", metavar="NAME", help="database with --mongo (default: rfkon)")
+    u.add_argument(
+        "--collection", metavar="NAME", help="collection with --mongo (default: RFKON_MB_WiFi)"
+    )
+    u.add_argument(
+        "--since",
+        type=unix_time_arg,
+        metavar="T",
+        help="only scans with node time t >= T (Unix seconds or ISO 8601; default: all)",
+    )
+    u.add_argument(
+        "--floor", type=int, metavar="F", help="only scans on this floor (default: the one floor)"
+    )
+    u.add_argument(
+        "--map", dest="map_id", metavar="ID", help="only scans with this map id (default: any)"
+    )
+    u.add_argument(
+        "--node-offset",
+        action="append",
+        default=[],
+        type=_node_offset,
+        metavar="NODE=DB",
+        help="a robot's receiver reads DB dB above the map: subtracted from that node's "
+        "readings (repeatable; default: none)",
+    )
+    u.set_defaults(func=_cmd_map_update)
     i = msub.add_parser(
         "import",
         help="turn a CSV survey (x_m,y_m,bssid,rss_dbm[,scan]) into a radio map file",
@@ -119,7 +163,75 @@ def _cmd_map_build(args: argparse.Namespace) -> int:
         f"{s.readings} readings to {args.out}; dropped {s.landmarks_dropped} landmarks "
         f"({s.scans_dropped} scans) under --min-samples {args.min_samples}; skipped "
         f"{s.readings_malformed} malformed readings, {s.readings_repeated} repeated readings, "
-        f"{s.messages_malformed_pos} messages with a malformed pos",
+        f"{s.messages_malformed_pos} messages with a malformed pos, "
+        f"{s.messages_estimated_pos} robot scans (pos.cov: use 'haskond map update')",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _node_offset(text: str) -> tuple[str, float]:
+    """``NODE=DB`` of ``--node-offset``."""
+    import math
+
+    node, sep, value = text.rpartition("=")
+    try:
+        db = float(value)
+    except ValueError:
+        db = math.nan
+    if not sep or not node or not math.isfinite(db):
+        raise argparse.ArgumentTypeError(f"expected NODE=DB (dB, a number), got {text!r}")
+    return node, db
+
+
+def _cmd_map_update(args: argparse.Namespace) -> int:
+    from haskond.errors import MapStoreError, RadioMapError
+    from haskond.mapupdate import ReadStats, UpdateOptions, read_lines, read_messages, update_map
+    from haskond.radiomap import RadioMap
+
+    stats = ReadStats()
+    try:
+        base = RadioMap.load(args.base)
+        scans = []
+        if args.mongo is not None:
+            from haskond.mapbuild import DEFAULT_COLLECTION, DEFAULT_DB
+            from haskond.mapstore import read_scan_documents
+
+            docs = read_scan_documents(
+                args.mongo,
+                args.db or DEFAULT_DB,
+                since=args.since,
+                collection=args.collection or DEFAULT_COLLECTION,
+            )
+            scans = read_messages(docs, stats, where="stored message")
+        else:
+            for name in args.scans:
+                if name == "-":
+                    scans += read_lines(sys.stdin.buffer, stats, where="<stdin> line")
+                    continue
+                with open(name, "rb") as f:
+                    scans += read_lines(f, stats, where=f"{name} line")
+        if args.since is not None:
+            scans = [s for s in scans if s.t_s >= args.since]
+        options = UpdateOptions(
+            floor=args.floor, map_id=args.map_id, offsets_db=dict(args.node_offset)
+        )
+        done = update_map(base, scans, options)
+        done.radio_map.save(args.out)
+    except (MapStoreError, RadioMapError, OSError) as err:
+        print(f"haskond map update: error: {err}", file=sys.stderr)
+        return 1
+    for why in stats.errors:
+        print(f"haskond map update: skipped {why}", file=sys.stderr)
+    s = done.stats
+    print(
+        f"haskond map update: {done.radio_map.n_landmarks} landmarks, {done.radio_map.n_aps} "
+        f"APs to {args.out}; used {s.scans_exact} exact and {s.scans_robot} robot scans; "
+        f"level {s.level_shift_db:+.1f} dB; APs added {s.count('added')}, retired "
+        f"{s.count('retired')}, shifted {s.count('shifted')}; {s.cells_changed} values changed; "
+        f"skipped {s.scans_weightless} robot scans too uncertain, {s.scans_off_map} off the "
+        f"map, {s.scans_other_place} on another floor/map, {stats.without_pos} without pos, "
+        f"{stats.malformed} malformed messages, {stats.readings_malformed} malformed readings",
         file=sys.stderr,
     )
     return 0

@@ -80,6 +80,7 @@ class BuildStats:
     readings_repeated: int  # further readings of an AP already read in the same scan (dropped)
     messages_malformed_pos: int = 0  # messages with a pos that is not well formed (skipped)
     messages_without_pos: int = 0  # messages with no pos at all (not map data)
+    messages_estimated_pos: int = 0  # robots' scans (pos.cov): for map update, not a build
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,7 +97,9 @@ def positioned_filter(query: MapQuery, *, well_formed: bool = True) -> dict[str,
     With ``well_formed`` False, only the presence of ``pos`` and the query's conditions:
     the difference of the two counts is the number of messages with a malformed ``pos``.
     """
-    f: dict[str, Any] = {"pos": {"$exists": True}}
+    # a position with a covariance is a robot's estimate, not a survey: ``haskond map
+    # update`` weighs those scans; a build from them would make a landmark of every pose
+    f: dict[str, Any] = {"pos": {"$exists": True}, "pos.cov": {"$exists": False}}
     if well_formed:
         for key in ("pos.x", "pos.y", "pos.floor"):
             f[key] = {"$type": "number"}

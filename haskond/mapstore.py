@@ -59,9 +59,13 @@ def build_radio_map(
         loose = coll.count_documents(positioned_filter(query, well_formed=False))
         strict = coll.count_documents(positioned_filter(query))
         without_pos = coll.count_documents({"pos": {"$exists": False}})
+        estimated = coll.count_documents({"pos.cov": {"$exists": True}})
     built = rows_to_map(rows, query, **map_kwargs)
     stats = dataclasses.replace(
-        built.stats, messages_malformed_pos=loose - strict, messages_without_pos=without_pos
+        built.stats,
+        messages_malformed_pos=loose - strict,
+        messages_without_pos=without_pos,
+        messages_estimated_pos=estimated,
     )
     if stats.messages_malformed_pos:
         log.warning(
@@ -92,3 +96,22 @@ def load_radio_map(
         min_samples=min_samples,
         collection=collection,
     ).radio_map
+
+
+def read_scan_documents(
+    uri: str,
+    db: str = DEFAULT_DB,
+    *,
+    since: float | None = None,
+    collection: str = DEFAULT_COLLECTION,
+    timeout_s: float = DEFAULT_TIMEOUT_S,
+) -> list[dict[str, Any]]:
+    """The stored positioned messages (``pos`` present, node time ``t >= since``) as
+    documents, for :func:`haskond.mapupdate.read_messages`; the ``_id`` is not read (its
+    form is KONSENS' business). Raises :class:`MapStoreError` as :func:`build_radio_map`."""
+    query: dict[str, Any] = {"pos": {"$exists": True}}
+    if since is not None:
+        query["t"] = {"$gte": since}
+    fields = {"_id": 0, "node": 1, "t": 1, "pos": 1, "readings": 1}
+    with reading(uri, db, collection, timeout_s, MapStoreError) as coll:
+        return list(coll.find(query, fields))

@@ -225,7 +225,7 @@ class UpdateOptions:
     assign_max_factor: float = 0.5  # an exact scan farther than this x spacing is off the map
     min_shift_db: float = 1.0  # smaller AP shifts are noise: left alone
     max_shift_db: float = 15.0  # an AP's shift per update, at most
-    shift_prior_weight: float = 3.0  # shrinks a shift seen by little weight towards 0
+    shift_prior_weight: float = 1.0  # shrinks a shift seen by little weight towards 0
     shift_min_landmarks: int = 3  # evidence of an AP's shift needs this many landmarks
     node_alarm_db: float = 5.0  # ... unless fixed nodes see a change at least this large
     level_min_cells: int = 20  # (landmark, AP) values needed to shift the whole map
