@@ -278,6 +278,7 @@ def run(
                             "shifted": s.count("shifted"),
                             "robot_scans": s.scans_robot,
                             "weightless": s.scans_weightless,
+                            "inconsistent": s.scans_inconsistent,
                             "level_db": round(s.level_shift_db, 2),
                         }
                     )

@@ -220,6 +220,7 @@ class UpdateOptions:
     prior_scans_cap: float = 12.0  # the base map's evidence per landmark, in scans, at most
     robot_weight: float = 0.5  # weight of a robot scan with a perfectly known pose
     robot_max_sigma_factor: float = 1.0  # sigma beyond this x spacing: weight 0
+    robot_gate_db: float = 5.0  # a robot scan that fits its landmark worse is left out
     robot_local_weight: float = 0.3  # share of a robot scan's weight in a landmark's own value
     node_trust: float = 10.0  # an exact scan's weight in an AP's shift, x a robot scan's
     assign_max_factor: float = 0.5  # an exact scan farther than this x spacing is off the map
@@ -273,6 +274,7 @@ class UpdateStats:
     scans_exact: int
     scans_robot: int
     scans_weightless: int  # robot scans whose covariance is too large to count
+    scans_inconsistent: int  # robot scans that do not fit the map where they claim to be
     scans_off_map: int  # exact scans too far from every landmark, or outside the bounds
     scans_other_place: int  # scans on another floor or map
     cells_changed: int  # (landmark, AP) values that moved by more than 0.05 dB or appeared
@@ -300,6 +302,22 @@ def robot_weight(cov_m2: tuple[float, float, float], spacing_m: float, o: Update
     if sigma2 > (o.robot_max_sigma_factor**2) * s2:
         return 0.0
     return o.robot_weight * s2 / (s2 + sigma2)
+
+
+def _spread_db(
+    base: RadioMap, lm: int, readings: Mapping[str, float], col: Mapping[str, int]
+) -> float:
+    """How badly a scan fits its landmark: the median absolute deviation (dB) of (reading -
+    map) about its median, over the APs the map has there (0 with fewer than 3). A level
+    change moves the median, not the spread; a wrong place scatters the differences."""
+    row = base.rss[lm]
+    diff = [
+        v - row[col[b]] for b, v in readings.items() if b in col and not math.isnan(row[col[b]])
+    ]
+    if len(diff) < 3:
+        return 0.0
+    d = np.asarray(diff)
+    return float(np.median(np.abs(d - np.median(d))))
 
 
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
@@ -342,7 +360,7 @@ def update_map(
     n_l, n_a0 = base.n_landmarks, base.n_aps
     col = base.ap_index()
     new_cols: dict[str, int] = {}
-    other = off_map = weightless = n_exact = n_robot = 0
+    other = off_map = weightless = inconsistent = n_exact = n_robot = 0
     # per scan: landmark, weight, exact, readings (after the offset hook)
     used: list[tuple[int, float, bool, Mapping[str, float]]] = []
     for s in scans:
@@ -367,6 +385,9 @@ def update_map(
                 continue
             offset = o.offsets_db.get(s.node, 0.0)
             readings = {b: v - offset for b, v in s.readings.items()} if offset else s.readings
+            if _spread_db(base, lm, readings, col) > o.robot_gate_db:
+                inconsistent += 1
+                continue
             n_robot += 1
         for b in readings:
             if b not in col and b not in new_cols:
@@ -388,7 +409,7 @@ def update_map(
             det_x[k, lm, j] += w * v
             det_xx[k, lm, j] += w * v * v
     if not used:
-        stats = UpdateStats(0, 0, weightless, off_map, other, 0, 0.0, ())
+        stats = UpdateStats(0, 0, weightless, inconsistent, off_map, other, 0, 0.0, ())
         return MapUpdate(base, stats)
 
     mean0 = np.full((n_l, n_a), np.nan)
@@ -568,6 +589,7 @@ def update_map(
         scans_exact=n_exact,
         scans_robot=n_robot,
         scans_weightless=weightless,
+        scans_inconsistent=inconsistent,
         scans_off_map=off_map,
         scans_other_place=other,
         cells_changed=int(np.count_nonzero(changed)),

@@ -8,6 +8,7 @@ script (``sensdug.cli.konsens_parser``); ``python -m sensdug.apcli aps estimate 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import logging
 import math
@@ -16,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from haskond.configspec import unix_time
+from haskond.mongo import DEFAULT_TIMEOUT_S, reading
+from sensdug.apchanges import ChangeOptions, detect_changes
 from sensdug.apfit import ApFit, FitOptions, fit_ap
 from sensdug.apstore import (
     DEFAULT_COLLECTION,
@@ -49,7 +52,7 @@ def _height(text: str) -> float:
 
 
 def add_aps_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Register ``aps estimate`` on a ``konsens`` sub-parser set."""
+    """Register ``aps estimate`` and ``aps changes`` on a ``konsens`` sub-parser set."""
     aps = subparsers.add_parser(
         "aps",
         help="access-point positions from the stored readings",
@@ -79,6 +82,40 @@ def add_aps_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParse
     )
     e.add_argument("--out", required=True, metavar="FILE", help="aps.json to write, '-' = stdout")
     e.set_defaults(func=run_aps)
+    c = asub.add_parser(
+        "changes",
+        help="drift alarms: APs that appeared, vanished or shifted at the fixed nodes",
+        description="Compare each fixed node's scans window by window (a day by default) "
+        "and list the APs that appeared, vanished or changed level by --shift-db or more, "
+        "with when (docs/map-maintenance.md). Robots' scans (pos.cov) are not references.",
+    )
+    c.add_argument("--mongo", default=DEFAULT_URI, metavar="URI", help="default %(default)s")
+    c.add_argument("--db", default=DEFAULT_DB, metavar="NAME", help="default %(default)s")
+    c.add_argument(
+        "--collection", default=DEFAULT_COLLECTION, metavar="NAME", help="default %(default)s"
+    )
+    c.add_argument(
+        "--since",
+        type=_unix_s,
+        metavar="T",
+        help="only changes at t >= T (Unix s or ISO 8601; earlier scans are the reference)",
+    )
+    c.add_argument(
+        "--window",
+        type=_height,
+        default=ChangeOptions().window_s,
+        metavar="S",
+        help="window length, seconds (default %(default)s: a day)",
+    )
+    c.add_argument(
+        "--shift-db",
+        type=_height,
+        default=ChangeOptions().shift_db,
+        metavar="DB",
+        help="a level change at least this large is listed (default %(default)s dB)",
+    )
+    c.add_argument("--json", action="store_true", help="one JSON object a line (default: table)")
+    c.set_defaults(func=run_changes)
 
 
 def _number(v: float) -> float | None:
@@ -161,6 +198,37 @@ def run_aps(args: argparse.Namespace) -> int:
     print(
         f"konsens aps estimate: {ok} of {len(doc['aps'])} APs located"
         f" ({len(doc['aps']) - ok} unidentifiable) to {args.out}",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def run_changes(args: argparse.Namespace) -> int:
+    """Run ``aps changes`` with parsed arguments; returns the exit status."""
+    query: dict[str, Any] = {"pos": {"$exists": True}, "pos.cov": {"$exists": False}}
+    fields = {"_id": 0, "node": 1, "t": 1, "pos": 1, "readings": 1}
+    try:
+        options = ChangeOptions(window_s=args.window, shift_db=args.shift_db)
+        with reading(args.mongo, args.db, args.collection, DEFAULT_TIMEOUT_S, ApStoreError) as c:
+            docs = list(c.find(query, fields))
+    except (ApStoreError, ValueError) as err:
+        print(f"konsens aps changes: error: {err}", file=sys.stderr)
+        return 1
+    changes, skipped = detect_changes(docs, options, since=args.since)
+    for ch in changes:
+        if args.json:
+            print(json.dumps(ch.to_dict()))
+            continue
+        when = datetime.datetime.fromtimestamp(ch.t_s, datetime.UTC).isoformat(timespec="seconds")
+        level = (
+            f"{ch.before_dbm:.1f} -> {ch.after_dbm:.1f} dBm"
+            if ch.before_dbm is not None and ch.after_dbm is not None
+            else f"rate {ch.rate_before:.2f} -> {ch.rate_after:.2f}"
+        )
+        print(f"{when}  {ch.node:<12} {ch.mac}  {ch.change:<8}  {level}")
+    print(
+        f"konsens aps changes: {len(changes)} changes from {len(docs) - skipped} fixed-node "
+        f"scans ({skipped} skipped)",
         file=sys.stderr,
     )
     return 0

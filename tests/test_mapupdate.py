@@ -8,6 +8,7 @@ wire server (tests/realparts_mongo.py).
 
 from __future__ import annotations
 
+import itertools
 import json
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -177,7 +178,7 @@ def test_robot_weight_falls_with_the_covariance() -> None:
     o = UpdateOptions()
     w = [robot_weight((v, 0.0, v), 1.0, o) for v in (0.0, 0.1, 0.5, 0.9)]
     assert w[0] == o.robot_weight
-    assert all(a > b for a, b in zip(w, w[1:], strict=False))
+    assert all(a > b for a, b in itertools.pairwise(w))
 
 
 def test_no_runaway_from_the_robots_own_wrong_poses() -> None:
@@ -352,7 +353,9 @@ def test_cli_bad_base_map_is_one_line_exit_1(
     base = tmp_path / "base.json"
     base.write_text("{}", encoding="utf-8")
     scans = write_lines(tmp_path / "s.jsonl", [])
-    rc = main(["map", "update", str(base), "--out", str(tmp_path / "n.json"), "--scans", str(scans)])
+    rc = main(
+        ["map", "update", str(base), "--out", str(tmp_path / "n.json"), "--scans", str(scans)]
+    )
     err = capsys.readouterr().err
     assert rc == 1 and err.count("\n") == 1 and "not a radio map" in err
 
