@@ -195,6 +195,9 @@ def run_walk(
     return errors, lines, None if offset is None else float(offset)
 
 
+UPDATE_OPTS: dict[str, Any] = {}  # --update-opt: UpdateOptions fields for every update
+
+
 def update(radio_map: Any, lines: Sequence[str], floor: int, offsets: Mapping[str, float]) -> Any:
     """``radio_map`` updated from KONSENS lines, as ``haskond map update`` does."""
     from haskond.mapupdate import ReadStats, UpdateOptions, read_lines, update_map
@@ -203,7 +206,7 @@ def update(radio_map: Any, lines: Sequence[str], floor: int, offsets: Mapping[st
     scans = read_lines(lines, stats)
     if stats.malformed:
         raise RuntimeError(f"bench wrote malformed messages: {stats.errors}")
-    opts = UpdateOptions(floor=floor, map_id=MAP_ID, offsets_db=dict(offsets))
+    opts = UpdateOptions(floor=floor, map_id=MAP_ID, offsets_db=dict(offsets), **UPDATE_OPTS)
     return update_map(radio_map, scans, opts)
 
 
@@ -352,6 +355,7 @@ def run(
         "particles": n_particles,
         "filter_opts": opts,
         "offset_opts": dict(offset_opts or {}),
+        "update_opts": dict(UPDATE_OPTS),
         "score_from_scan": SCORE_FROM_SCAN + 1,
         "node_points": [list(p) for p in NODE_POINTS],
         "max_steps": max_steps,
@@ -429,6 +433,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         metavar="KEY=VALUE",
         help="extra filter option of offset8db's with_estimate (repeatable)",
     )
+    ap.add_argument(
+        "--update-opt",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="haskond.mapupdate.UpdateOptions field for every update (repeatable)",
+    )
     ap.add_argument("--no-control", action="store_true", help="skip the no-runaway control")
     ap.add_argument("--no-offset", action="store_true", help="skip offset8db")
     ap.add_argument("--max-steps", type=int, default=None, help="first N steps of each walk")
@@ -439,6 +450,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     try:
         opts = parse_filter_opts(args.filter_opt)
         offset_opts = parse_filter_opts(args.offset_opt)
+        UPDATE_OPTS.update(parse_filter_opts(args.update_opt))
     except ValueError as err:
         ap.error(str(err))
     result = run(

@@ -89,9 +89,12 @@ def add_parser(sub: Subparsers) -> None:
         "--scans",
         action="append",
         metavar="FILE",
-        help="KONSENS messages, one JSON object a line (repeatable; '-' = stdin)",
+        help="KONSENS messages, one JSON object a line (repeatable; '-' = stdin; "
+        "default: none, then --mongo is required)",
     )
-    src.add_argument("--mongo", metavar="URI", help="read the stored messages from MongoDB")
+    src.add_argument(
+        "--mongo", metavar="URI", help="read the stored messages from MongoDB (default: --scans)"
+    )
     u.add_argument("--db", metavar="NAME", help="database with --mongo (default: rfkon)")
     u.add_argument(
         "--collection", metavar="NAME", help="collection with --mongo (default: RFKON_MB_WiFi)"
