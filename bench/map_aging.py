@@ -11,10 +11,10 @@ from the 13th scan of each walk (``SCORE_FROM_SCAN``). Policies, i.e. the map it
 
 * ``stale``: month 01's ``trn01`` survey, never renewed;
 * ``fresh``: month m's own ``trn01`` (a new survey every month: the oracle);
-* ``self``: month 01's survey, then updated every month by :func:`haskond.mapupdate.
-  update_map` — first from the month's fixed nodes (``tst01`` scans at ``NODE_POINTS``, two
-  of the survey positions per floor, exact positions), then, after the walk, from the walk's
-  scans placed at the filter's *estimates* with the pose covariance (never the truth). Every
+* ``self``: month 01's survey, then updated after every month's walk by :func:`haskond.
+  mapupdate.update_map` from the walk's scans placed at the filter's *estimates* with the
+  pose covariance (never the truth), together with the month's fixed nodes (``tst01`` scans
+  at ``NODE_POINTS``, two of the survey positions per floor, exact positions). Every
   scan goes through the KONSENS wire format (one JSON line a message) and
   :func:`haskond.mapupdate.read_lines`, as ``haskond map update --scans`` reads it. If the
   filter has an attribute ``rss_offset_db`` (issue 14 §3), it is passed as the robot's
@@ -258,15 +258,13 @@ def run(
                     add("fresh", floor, m, run_walk(fresh[m], walks[m], n_particles, key, opts)[0])
                 for p in self_maps:
                     radio_map = self_maps[p]
-                    if p == "self":
-                        radio_map = update(
-                            radio_map, node_lines(loaded[m], floor), floor, {}
-                        ).radio_map
                     e, lines, offset = run_walk(
                         radio_map, walks[m], n_particles, key, opts, floor=floor, record=True
                     )
                     add(p, floor, m, e)
                     offsets = {} if offset is None else {ROBOT: offset}
+                    if p == "self":  # the nodes' scans of the month go into the same update
+                        lines = [*node_lines(loaded[m], floor), *lines]
                     done = update(radio_map, lines, floor, offsets)
                     self_maps[p] = done.radio_map
                     s = done.stats

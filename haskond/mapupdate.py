@@ -228,7 +228,7 @@ class UpdateOptions:
     max_shift_db: float = 15.0  # an AP's shift per update, at most
     shift_prior_weight: float = 1.0  # shrinks a shift seen by little weight towards 0
     shift_min_landmarks: int = 3  # evidence of an AP's shift needs this many landmarks
-    node_alarm_db: float = 5.0  # ... unless fixed nodes see a change at least this large
+    node_alarm_db: float = 8.0  # ... unless fixed nodes see a change at least this large
     level_min_cells: int = 20  # (landmark, AP) values needed to shift the whole map
     local_min_coverage: float = 0.5  # landmark values move only if this share is scanned
     max_local_move_db: float = 6.0  # one update moves one value at most this far (beyond shift)
@@ -478,16 +478,17 @@ def update_map(
         )
     n0 = np.minimum(n_scans0, o.prior_scans_cap)  # (L,) prior evidence in scans
     c0 = rate0 * n0[:, None]  # prior detections (effective)
-    seen = local_scan_w > 0
+    # a landmark fresher than its neighbours attracts every scan: a few fixed nodes
+    # correct levels (above); landmark values, detection rates and new APs change only
+    # when the scans cover the map
+    coverage = float(np.count_nonzero(local_scan_w > 0)) / n_l
+    local_ok = coverage >= o.local_min_coverage
+    seen = (local_scan_w > 0) & local_ok
     n1 = np.where(seen, n0 + local_scan_w, n_scans0)
     c1 = np.where(seen[:, None], c0 + local_det_w, rate0 * n_scans0[:, None])
     mean2 = mean1.copy()
     std2 = std0.copy()
     # blend where the map had a value and the landmark's scans heard the AP
-    # a landmark fresher than its neighbours attracts every scan: a few fixed nodes
-    # correct levels (above), landmark values move only when the scans cover the map
-    coverage = float(np.count_nonzero(seen)) / n_l
-    local_ok = coverage >= o.local_min_coverage
     blend = heard0 & (local_det_w > 0) & local_ok
     c0b = np.where(blend, c0, 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -514,7 +515,7 @@ def update_map(
         ~heard0
         & admit[None, :]
         & ((det_w[0] > 0) | (robot_ok[None, :] & (local_det_w >= o.new_cell_min_weight)))
-        & (local_ok | ~heard0.any(axis=0))[None, :]
+        & local_ok
     )
     with np.errstate(invalid="ignore", divide="ignore"):
         exact_mean = det_x[0] / det_w[0]

@@ -393,3 +393,28 @@ def test_cli_updates_from_mongo_and_build_leaves_robot_scans_out(
     built = build_radio_map(mongo_server.uri, mongo_db)
     assert built.radio_map.n_landmarks == len(GRID_M)
     assert built.stats.messages_estimated_pos == 1
+
+
+def test_a_few_fixed_nodes_shift_levels_but_do_not_rewrite_their_landmarks() -> None:
+    """Two nodes (2 of 36 landmarks): a new AP they hear is not added (it would pull every
+    scan to them), their landmarks' values and rates stay those of the map, and an AP both
+    see 12 dB weaker (a drift alarm) is shifted across the whole map."""
+    rng = np.random.default_rng(9)
+    base = base_map()
+    scans = []
+    for xy in (GRID_M[0], GRID_M[-1]):
+        for _ in range(12):
+            values = truth_rss(xy[None, :])[0] + rng.normal(0.0, 2.0, len(APS))
+            values[1] -= 12.0
+            readings = {**dict(zip(APS, map(float, values), strict=True)), NEW_AP: -60.0}
+            del readings[APS[5]]
+            scans.append(scan(float(xy[0]), float(xy[1]), readings))
+    done = update_map(base, scans)
+    new = done.radio_map
+    assert NEW_AP not in new.bssids and APS[5] in new.bssids
+    assert np.array_equal(new.count, base.count) and np.array_equal(new.n_scans, base.n_scans)
+    shifted = column(new, APS[1]) - column(base, APS[1])
+    np.testing.assert_allclose(shifted, shifted[0])  # one shift for the whole column
+    assert shifted[0] == pytest.approx(-12.0, abs=1.5)
+    for j in (0, 2, 3, 4):
+        np.testing.assert_allclose(column(new, APS[j]), column(base, APS[j]))
