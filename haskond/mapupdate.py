@@ -222,7 +222,7 @@ class UpdateOptions:
     robot_max_sigma_factor: float = 1.0  # sigma beyond this x spacing: weight 0
     robot_gate_db: float = 5.0  # a robot scan that fits its landmark worse is left out
     robot_local_weight: float = 0.3  # share of a robot scan's weight in a landmark's own value
-    node_trust: float = 10.0  # an exact scan's weight in an AP's shift, x a robot scan's
+    node_trust: float = 3.0  # a fixed node's landmark counts as this many in an AP's shift
     assign_max_factor: float = 0.5  # an exact scan farther than this x spacing is off the map
     min_shift_db: float = 1.0  # smaller AP shifts are noise: left alone
     max_shift_db: float = 15.0  # an AP's shift per update, at most
@@ -436,11 +436,15 @@ def update_map(
 
     # 1a. one level shift of the whole map (a device or building-wide change): the
     # weighted median over every (landmark, AP) the scans heard where the map has a value
-    trust_w = o.node_trust * det_w[0] + det_w[1]
+    # votes per landmark in an AP's shift: a landmark a robot passed counts at most once,
+    # one with exact scans (a fixed node) node_trust times, so neither many scans at one
+    # place nor one node's local difference decides a whole column
+    trust_w = np.where(det_w[0] > 0, o.node_trust, np.minimum(det_w[1], 1.0))
     both = heard0 & (w_any > 0)
     level = 0.0
     if np.count_nonzero(both) >= o.level_min_cells:
-        med = _weighted_median((obs_mean - mean0)[both], trust_w[both])
+        # plain weights: a fixed node is trusted for its APs (below), not for the building
+        med = _weighted_median((obs_mean - mean0)[both], w_any[both])
         if abs(med) >= o.min_shift_db:
             level = float(np.clip(med, -o.max_shift_db, o.max_shift_db))
     mean0s = mean0 + level
@@ -468,28 +472,29 @@ def update_map(
     shift[:n_a0] += level
     mean1 = mean0 + shift[None, :]
 
-    # 2. landmark values: the shifted prior blended with the local evidence
-    local_scan_w = scan_w[0] + o.robot_local_weight * scan_w[1]  # (L,)
-    local_det_w = det_w[0] + o.robot_local_weight * det_w[1]  # (L, A)
+    # 2. landmark values: the shifted prior blended with the local evidence. A landmark
+    # fresher than its neighbours attracts every scan, so each kind of scan writes values,
+    # detection rates and new APs only where it covers the map: a survey does, a robot's
+    # walk does, a few fixed nodes do not (they correct levels, above)
+    cover = np.count_nonzero(scan_w > 0, axis=1) / n_l  # [exact, robot]
+    f_exact = 1.0 if cover[0] >= o.local_min_coverage else 0.0
+    f_robot = o.robot_local_weight if cover[1] >= o.local_min_coverage else 0.0
+    local_scan_w = f_exact * scan_w[0] + f_robot * scan_w[1]  # (L,)
+    local_det_w = f_exact * det_w[0] + f_robot * det_w[1]  # (L, A)
     with np.errstate(invalid="ignore", divide="ignore"):
-        local_mean = (det_x[0] + o.robot_local_weight * det_x[1]) / local_det_w
+        local_mean = (f_exact * det_x[0] + f_robot * det_x[1]) / local_det_w
         local_var = np.maximum(
-            (det_xx[0] + o.robot_local_weight * det_xx[1]) / local_det_w - local_mean**2, 0.0
+            (f_exact * det_xx[0] + f_robot * det_xx[1]) / local_det_w - local_mean**2, 0.0
         )
     n0 = np.minimum(n_scans0, o.prior_scans_cap)  # (L,) prior evidence in scans
     c0 = rate0 * n0[:, None]  # prior detections (effective)
-    # a landmark fresher than its neighbours attracts every scan: a few fixed nodes
-    # correct levels (above); landmark values, detection rates and new APs change only
-    # when the scans cover the map
-    coverage = float(np.count_nonzero(local_scan_w > 0)) / n_l
-    local_ok = coverage >= o.local_min_coverage
-    seen = (local_scan_w > 0) & local_ok
+    seen = local_scan_w > 0
     n1 = np.where(seen, n0 + local_scan_w, n_scans0)
     c1 = np.where(seen[:, None], c0 + local_det_w, rate0 * n_scans0[:, None])
     mean2 = mean1.copy()
     std2 = std0.copy()
     # blend where the map had a value and the landmark's scans heard the AP
-    blend = heard0 & (local_det_w > 0) & local_ok
+    blend = heard0 & (local_det_w > 0)
     c0b = np.where(blend, c0, 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         blended = (c0b * mean1 + local_det_w * local_mean) / (c0b + local_det_w)
@@ -514,8 +519,10 @@ def update_map(
     fresh = (
         ~heard0
         & admit[None, :]
-        & ((det_w[0] > 0) | (robot_ok[None, :] & (local_det_w >= o.new_cell_min_weight)))
-        & local_ok
+        & (
+            ((det_w[0] > 0) & (f_exact > 0))
+            | (robot_ok[None, :] & (f_robot > 0) & (local_det_w >= o.new_cell_min_weight))
+        )
     )
     with np.errstate(invalid="ignore", divide="ignore"):
         exact_mean = det_x[0] / det_w[0]

@@ -418,3 +418,22 @@ def test_a_few_fixed_nodes_shift_levels_but_do_not_rewrite_their_landmarks() -> 
     assert shifted[0] == pytest.approx(-12.0, abs=1.5)
     for j in (0, 2, 3, 4):
         np.testing.assert_allclose(column(new, APS[j]), column(base, APS[j]))
+
+
+def test_fixed_nodes_in_a_robot_update_do_not_make_their_landmarks_fresher() -> None:
+    """Nodes at 2 landmarks with a robot's walk over all of them: the nodes' readings (their
+    landmarks read 6 dB hotter than the map, locally) do not overwrite those landmarks."""
+    rng = np.random.default_rng(10)
+    base = base_map()
+    corners = (0, len(GRID_M) - 1)
+    scans = []
+    for i in corners:
+        for _ in range(12):
+            values = truth_rss(GRID_M[i][None, :])[0] + 6.0 + rng.normal(0.0, 1.0, len(APS))
+            scans.append(scan(*GRID_M[i], dict(zip(APS, map(float, values), strict=True))))
+    for xy in np.repeat(GRID_M, 3, axis=0):
+        values = truth_rss(xy[None, :])[0] + rng.normal(0.0, 2.0, len(APS))
+        scans.append(scan(*xy, dict(zip(APS, map(float, values), strict=True)), (0.05, 0, 0.05)))
+    new = update_map(base, scans).radio_map
+    for i in corners:
+        assert np.max(np.abs(new.rss[i] - base.rss[i])) < 2.0
