@@ -37,6 +37,7 @@ from haskond.pose import Pose
 from haskond.radiomap import RadioMap
 from haskond.recovery import Recovery
 from haskond.resample import Resampler
+from haskond.rssoffset import RssOffsetEstimator
 
 F32 = np.float32
 TWO_PI = 2.0 * math.pi
@@ -100,6 +101,10 @@ class FilterOptions:
             has moved ``converged_heading_after_m`` since the last reset (a moving robot's
             heading matters and can be known), also a concentrated heading there: mean
             resultant length at least ``converged_heading_r`` (0.9: about 26 degrees).
+        rss_offset: ``"estimate"`` (default) estimates the receiver's RSS offset against the
+            map online, pose-free (:mod:`haskond.rssoffset`), and subtracts it from every
+            reading before scoring (``rss_offset_db``); ``"off"`` (paper) scores the
+            readings as they come.
     """
 
     resampling: Literal["systematic", "multinomial"] = "systematic"
@@ -129,6 +134,7 @@ class FilterOptions:
     converged_support: float = 0.9
     converged_heading_after_m: float = 0.5
     converged_heading_r: float = 0.9
+    rss_offset: Literal["estimate", "off"] = "estimate"
 
     @classmethod
     def paper(cls) -> FilterOptions:
@@ -143,6 +149,7 @@ class FilterOptions:
             cov_spread_factor=1.0,
             cov_still_scans=1,
             cov_map_factor=0.0,
+            rss_offset="off",
         )
 
 
@@ -159,6 +166,7 @@ class FilterStats:
     injected: int = 0
     capped_updates: int = 0
     invalid_rss: int = 0
+    duplicate_aps: int = 0
 
 
 _FILTER_FIELDS = {f.name for f in fields(FilterOptions)}
@@ -256,6 +264,24 @@ class ParticleFilter:
             noise=fo.noise,
         )
         self._ap_index = radio_map.ap_index()
+        self._in_scan = np.zeros(radio_map.n_aps, bool)
+        if fo.rss_offset not in ("estimate", "off"):
+            raise ValueError(f"rss_offset must be 'estimate' or 'off', got {fo.rss_offset!r}")
+        probe_units = self.model.units[n:]
+        self.offset_estimator = RssOffsetEstimator(
+            self.model.expected_rss_dbm[probe_units],
+            self.model.sigma_dbm[probe_units],
+            self.model.expected_rss_dbm,
+            self.model.sigma_dbm,
+            enabled=fo.rss_offset == "estimate",
+            nu=self.measurement_options.nu,
+            k_eff=self.measurement_options.k_eff,
+        )
+        m = min(n, self.offset_estimator.belief_points)
+        self._belief_idx = np.linspace(0, n - 1, m).astype(np.intp)  # a fixed spread sample
+        self._belief_units = np.empty(m, np.intp)
+        self._belief_w = np.empty(m, F32)
+        self._belief_ok = False  # the last estimate was converged: its belief may teach
         spacing_m = radio_map.median_spacing_m()
         self.recovery = Recovery(
             n,
@@ -322,6 +348,18 @@ class ParticleFilter:
         return float(min(self.n, max(1.0, 1.0 / float(np.dot(self._w, self._w)))))
 
     @property
+    def rss_offset_db(self) -> float:
+        """The receiver's RSS offset (dB, readings minus map) subtracted from every reading
+        before scoring; 0.0 while unknown or with ``rss_offset="off"``."""
+        return self.offset_estimator.offset_db
+
+    def set_rss_offset(self, offset_db: float | None, weight_scans: float = 4.0) -> None:
+        """Start the offset estimate from ``offset_db`` (a persisted one; None forgets it),
+        as if ``weight_scans`` scans had said so. A pose reset keeps the offset: it is the
+        receiver's, not the place's."""
+        self.offset_estimator.reset(offset_db, weight_scans)
+
+    @property
     def log_evidence(self) -> float:
         """log p(last scan | belief before it), tempered; 0 before any update."""
         return self._last_log_evidence
@@ -380,6 +418,7 @@ class ParticleFilter:
         self._still_scans = 0
         self.estimator.reset()
         self.recovery.reset()
+        self._belief_ok = False
 
     def _clamp(self) -> None:
         b = self._buf
@@ -411,12 +450,14 @@ class ParticleFilter:
 
         BSSIDs the map does not know are ignored and counted (``stats.unknown_bssids``);
         readings that are NaN are skipped, ones outside -150..30 dBm skipped and counted
-        (``stats.invalid_rss``).
+        (``stats.invalid_rss``); an AP given twice (two spellings of its BSSID) counts once,
+        with its first reading (``stats.duplicate_aps``).
         A scan sharing no AP with the map leaves the filter unchanged and returns False.
         Weights that all underflow are reset to uniform (``stats.weight_resets``).
         """
         model = self.model
         index = self._ap_index
+        in_scan = self._in_scan
         aps: list[int] = []
         values: list[float] = []
         for bssid, dbm in rss.items():
@@ -430,8 +471,13 @@ class ParticleFilter:
                 if dbm is not None and not math.isnan(dbm):
                     self.stats.invalid_rss += 1
                 continue
+            if in_scan[j]:  # one AP under two spellings: the first reading counts
+                self.stats.duplicate_aps += 1
+                continue
+            in_scan[j] = True
             aps.append(j)
             values.append(dbm)
+        in_scan[aps] = False
         k = len(aps)
         if k == 0:
             self.stats.no_common_ap += 1
@@ -441,6 +487,13 @@ class ParticleFilter:
             self._still_scans, self._still_m = 1, 0.0  # a new place: its own map error
         else:
             self._still_scans += 1
+        offset = self.offset_estimator
+        raw = values
+        if offset.enabled:
+            offset.observe(aps, raw, 1.0 / self._still_scans)  # raw readings, pose-free
+            if offset.offset_db != 0.0:
+                o = offset.offset_db
+                values = [v - o for v in raw]
         model.set_scan_all(aps, values)
         if self._units_stale:
             model.units_of(self._buf[:2])
@@ -474,6 +527,13 @@ class ParticleFilter:
             return True
         self._last_log_evidence = peak + math.log(total) - log_scale
         inject = self._recovery_count(ll_all[self.n :])
+        if offset.enabled and self._belief_ok and not inject:
+            # a converged belief that explains the scan teaches the offset (unbiased)
+            model.particle_units.take(self._belief_idx, out=self._belief_units, mode="clip")
+            w.take(self._belief_idx, out=self._belief_w, mode="clip")
+            offset.observe_belief(
+                aps, raw, self._belief_units, self._belief_w, 1.0 / self._still_scans
+            )
         ess = total * total / float(np.dot(w, w))
         if inject or ess < self.options.resample_threshold * self.n:
             self._resample(inject)  # the resampler takes unnormalised weights
@@ -533,6 +593,8 @@ class ParticleFilter:
     def estimate(self) -> Pose:
         """The point estimate with the whole set's 3 x 3 covariance (1-sigma squared):
         :meth:`haskond.estimate.Estimator.estimate`."""
-        return self.estimator.estimate(
+        pose = self.estimator.estimate(
             self._buf, self._w, self.ess, self._travel_m, self._still_scans
         )
+        self._belief_ok = pose.converged
+        return pose

@@ -268,6 +268,7 @@ class SavedPose:
     y: float
     theta: float
     cov: tuple[float, ...]  # 9 numbers
+    rss_offset_db: float | None = None  # the receiver's RSS offset (filter), None: unknown
 
 
 def encode_saved(p: SavedPose) -> str:
@@ -283,6 +284,8 @@ def encode_saved(p: SavedPose) -> str:
         "theta": p.theta,
         "cov": list(p.cov),
     }
+    if p.rss_offset_db is not None:  # absent: the file is the same as before issue 14
+        doc["rss_offset_db"] = p.rss_offset_db
     return dumps(doc) + "\n"
 
 
@@ -310,6 +313,7 @@ def decode_saved(text: str) -> SavedPose:
         _number(doc, "y"),
         _number(doc, "theta"),
         tuple(_number({"c": v}, "c") for v in cov),
+        _number(doc, "rss_offset_db") if "rss_offset_db" in doc else None,
     )
 
 
