@@ -8,6 +8,7 @@ with 5 % noise) on:
 
 * ``no_offset``: the month's own map (``trn01``), the walk as measured, the filter's
   defaults (offset estimate on);
+* ``no_offset_off``: the same with ``rss_offset="off"`` (the filter before issue 14);
 * ``with_estimate``: the same map, ``--offset-db`` (default +8 dB) added to every detected
   reading of the walk (a robot adapter that reads hotter than the survey phone), estimate on;
 * ``without_estimate``: the same offset walk with ``rss_offset="off"``;
@@ -40,7 +41,7 @@ from bench import real_uji, uji
 from bench.common import emit, machine, parser
 
 DATA_DIR = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "uji_longterm"
-CASES = ("no_offset", "with_estimate", "without_estimate", "stale", "stale_off")
+CASES = ("no_offset", "no_offset_off", "with_estimate", "without_estimate", "stale", "stale_off")
 TARGET_OFFSET_RATIO = 1.15
 TARGET_STALE_RATIO = 1.5
 
@@ -128,6 +129,7 @@ def run(
             hot = _shifted(walk, offset_db)
             runs = {
                 "no_offset": (fresh, walk, {}),
+                "no_offset_off": (fresh, walk, {"rss_offset": "off"}),
                 "with_estimate": (fresh, hot, {}),
                 "without_estimate": (fresh, hot, {"rss_offset": "off"}),
                 "stale": (stale, walk, {}),

@@ -77,6 +77,8 @@ class RssOffsetEstimator:
         engage_db: float = 2.0,
         release_db: float = 1.0,
         free_engage_db: float = 4.0,
+        min_free_scans: float = 2.0,
+        max_free_std_db: float = 2.5,
         max_gap_nats: float = 2.0,
     ) -> None:
         mu = np.asarray(mu_dbm, dtype=np.float64)
@@ -147,6 +149,8 @@ class RssOffsetEstimator:
         self.belief_rejected = 0
         self.max_gap_nats = float(max_gap_nats)
         self.free_engage_db = float(free_engage_db)
+        self.min_free_scans = float(min_free_scans)
+        self.max_free_std_db = float(max_free_std_db)
         self.source = "none"  # what the applied offset comes from: "none", "free", "belief"
         self._free_peak = math.inf
         self._scan = np.empty(g, np.float64)
@@ -320,7 +324,11 @@ class RssOffsetEstimator:
         var = float(np.dot(post, self._grid2)) / total - mean * mean
         self.std_db = math.sqrt(max(var, 0.0) + self._step_db**2 / 12.0)
         self.mode_db = mode
-        if (self.scans < self.min_scans and not use_belief) or self.std_db > self.max_std_db:
+        if not use_belief and (
+            self.scans < self.min_free_scans or self.std_db > self.max_free_std_db
+        ):
+            return
+        if use_belief and self.std_db > self.max_std_db:
             return
         engage = self.engage_db if use_belief else self.free_engage_db
         held = self.offset_db != 0.0 and abs(mode) >= self.release_db  # hysteresis
