@@ -500,6 +500,7 @@ class Daemon:
             **self.maps.status(),
             "n_particles": loc.filter.n,
             "ess": loc.filter.ess,
+            "rss_offset_db": loc.filter.rss_offset_db,
             "pose_rate_hz": self.publisher.rate.hz(now),
             "started_from": self.started_from,
             "counters": {
