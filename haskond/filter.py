@@ -531,9 +531,7 @@ class ParticleFilter:
             # a converged belief that explains the scan teaches the offset (unbiased)
             model.particle_units.take(self._belief_idx, out=self._belief_units, mode="clip")
             w.take(self._belief_idx, out=self._belief_w, mode="clip")
-            offset.observe_belief(
-                aps, raw, self._belief_units, self._belief_w, 1.0 / self._still_scans
-            )
+            offset.observe_belief(aps, raw, self._belief_units, self._belief_w)
         ess = total * total / float(np.dot(w, w))
         if inject or ess < self.options.resample_threshold * self.n:
             self._resample(inject)  # the resampler takes unnormalised weights

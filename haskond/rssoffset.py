@@ -64,7 +64,7 @@ class RssOffsetEstimator:
         belief_points: int = 16,
         min_db: float = -20.0,
         max_db: float = 20.0,
-        step_db: float = 0.5,
+        step_db: float = 1.0,
         forget: float = 0.97,
         top: int = 8,
         valid_min_dbm: float = -85.0,
@@ -80,6 +80,7 @@ class RssOffsetEstimator:
         min_free_scans: float = 2.0,
         max_free_std_db: float = 2.5,
         max_gap_nats: float = 2.0,
+        settled_stride: int = 8,
     ) -> None:
         mu = np.asarray(mu_dbm, dtype=np.float64)
         sig = np.asarray(sigma_dbm, dtype=np.float64)
@@ -136,13 +137,17 @@ class RssOffsetEstimator:
         self.belief_points = mb
         rows = max(q, mb)
         self._r = np.empty((rows, ka, g), F32)
-        self._vq = np.empty((rows, ka, 1), bool)
+        self._wq = np.empty((rows, ka, 1), bool)  # weak: the map expects the AP below valid
+        self._dq = np.empty((ka, q), F32)
+        self._sq = np.empty((ka, q), F32)
+        self._vsel = np.empty((ka, q), bool)
         self._ll = np.empty((rows, g), F32)
         self._bw = np.empty((rows, 1), F32)
         self._bmu = np.empty((max(mb, 1), a), np.float64)
         self._bsig = np.empty((max(mb, 1), a), np.float64)
-        self._bd = np.empty((max(mb, 1), ka), np.float64)
-        self._bs = np.empty((max(mb, 1), ka), np.float64)
+        self._b64 = np.empty((max(mb, 1), ka), np.float64)
+        self._bd = np.empty((max(mb, 1), ka), F32)
+        self._bs = np.empty((max(mb, 1), ka), F32)
         self._bv = np.empty((max(mb, 1), ka), bool)
         self._belief = np.zeros(g, np.float64)
         self.belief_scans = 0.0
@@ -151,6 +156,11 @@ class RssOffsetEstimator:
         self.free_engage_db = float(free_engage_db)
         self.min_free_scans = float(min_free_scans)
         self.max_free_std_db = float(max_free_std_db)
+        self.settled_stride = max(1, int(settled_stride))
+        self._tick = 0
+        self._pending = 0.0
+        self._observed = False
+        self._weight = 1.0
         self.source = "none"  # what the applied offset comes from: "none", "free", "belief"
         self._free_peak = math.inf
         self._scan = np.empty(g, np.float64)
@@ -169,6 +179,8 @@ class RssOffsetEstimator:
         self._belief.fill(0.0)
         self.scans = 0.0
         self.belief_scans = 0.0
+        self._tick = 0
+        self._pending = 0.0
         self.std_db = math.inf
         if offset_db is None or not math.isfinite(offset_db):
             self.offset_db = self.mode_db = 0.0
@@ -185,8 +197,18 @@ class RssOffsetEstimator:
         map's error there is the same for all of them). Returns whether the scan counted
         (enabled and at least ``min_aps`` APs)."""
         k = len(aps)
+        self._observed = False
         if not self.enabled or k < self.min_aps:
             return False
+        self._pending += weight
+        if self.belief_scans >= self.min_scans:  # settled: every settled_stride-th scan
+            self._tick += 1
+            if self._tick < self.settled_stride:
+                return False
+        self._tick = 0
+        weight, self._pending = self._pending, 0.0
+        self._observed = True
+        self._weight = weight
         self._aps[:k] = aps
         self._z[:k, 0] = rss_dbm
         ix = self._aps[:k]
@@ -217,13 +239,15 @@ class RssOffsetEstimator:
         else:
             self._sel[:] = np.arange(q)
         # Student-t log-likelihood of (d - o) / sigma on the offset grid at the chosen ones
+        sel = self._sel
+        dq, sq, vq = self._dq[:k, :q], self._sq[:k, :q], self._vsel[:k, :q]
+        d.take(sel, axis=1, out=dq, mode="clip")
+        s.take(sel, axis=1, out=sq, mode="clip")
+        v.take(sel, axis=1, out=vq, mode="clip")
         r = self._r[:q, :k]
-        vq = self._vq[:q, :k]
-        for i in range(q):
-            col = int(self._sel[i])
-            np.subtract(d[:, col : col + 1], self._grid32, out=r[i])
-            np.multiply(r[i], s[:, col : col + 1], out=r[i])
-            vq[i, :, 0] = v[:, col]
+        np.subtract(dq.T[:, :, None], self._grid32, out=r)
+        np.multiply(r, sq.T[:, :, None], out=r)
+        np.logical_not(vq.T[:, :, None], out=self._wq[:q, :k])
         self._bw[:q].fill(1.0)
         self._free_peak = self._mixture(q, k)
         self._accumulate(self._evidence, weight)
@@ -237,7 +261,6 @@ class RssOffsetEstimator:
         rss_dbm: Sequence[float],
         units: NDArray[np.intp],
         weights: NDArray[np.float32],
-        weight: float = 1.0,
     ) -> bool:
         """Take one scan's raw readings against a converged belief: the map's expected RSS
         at the raster ``units`` of ``belief_points`` particles with their ``weights``. The
@@ -246,8 +269,9 @@ class RssOffsetEstimator:
         pose-free one is not: a landmark is rarely where the robot is)."""
         k = len(aps)
         m = units.shape[0]
-        if not self.enabled or k < self.min_aps or self._unit_mu is None or m > self.belief_points:
+        if not self._observed or self._unit_mu is None or m > self.belief_points:
             return False
+        weight = self._weight  # the scans since the last observed one, as observe counted
         self._aps[:k] = aps
         self._z[:k, 0] = rss_dbm
         ix = self._aps[:k]
@@ -255,16 +279,18 @@ class RssOffsetEstimator:
         self._unit_mu.take(units, axis=0, out=bmu, mode="clip")
         self._unit_sig.take(units, axis=0, out=bsig, mode="clip")
         bd, bs, bv = self._bd[:m, :k], self._bs[:m, :k], self._bv[:m, :k]
-        bmu.take(ix, axis=1, out=bd, mode="clip")
-        bsig.take(ix, axis=1, out=bs, mode="clip")
-        np.greater_equal(bd, self.valid_min_dbm, out=bv)
+        b64 = self._b64[:m, :k]
+        bmu.take(ix, axis=1, out=b64, mode="clip")
+        np.copyto(bd, b64, casting="same_kind")  # small: (m, k) float32 from here on
+        bsig.take(ix, axis=1, out=b64, mode="clip")
+        np.copyto(bs, b64, casting="same_kind")
+        np.greater_equal(bd, F32(self.valid_min_dbm), out=bv)
         np.subtract(self._z[:k, 0], bd, out=bd)  # z - mu
-        np.maximum(bs, 1e-3, out=bs)
+        np.maximum(bs, F32(1e-3), out=bs)
         r = self._r[:m, :k]
-        for i in range(m):
-            np.subtract(bd[i, :, None], self._grid32, out=r[i])
-            np.divide(r[i], bs[i, :, None], out=r[i])
-            self._vq[i, :k, 0] = bv[i]
+        np.subtract(bd[:, :, None], self._grid32, out=r)
+        np.divide(r, bs[:, :, None], out=r)
+        np.logical_not(bv[:, :, None], out=self._wq[:m, :k])
         np.copyto(self._bw[:m, 0], weights)
         peak = self._mixture(m, k)
         if peak < self._free_peak - self.max_gap_nats:  # the best landmarks explain it better
@@ -280,12 +306,11 @@ class RssOffsetEstimator:
         log-likelihood of rows ``r[i]`` = (d - o) / sigma), up to the returned constant
         (the best row's best offset's log-likelihood)."""
         r = self._r[:q, :k]
-        vq = self._vq[:q, :k]
         ll = self._ll[:q]
         np.multiply(r, self._pre, out=r)
         np.multiply(r, r, out=r)
         np.log1p(r, out=r)
-        np.copyto(r, self._c_weak, where=~vq)
+        np.copyto(r, self._c_weak, where=self._wq[:q, :k])
         np.add.reduce(r, axis=1, out=ll)
         temper = min(1.0, self.k_eff / k)
         np.multiply(ll, F32(-0.5 * (self.nu + 1.0) * temper), out=ll)

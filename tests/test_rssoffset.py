@@ -51,7 +51,8 @@ def _filter(**kw: object) -> ParticleFilter:
 def test_estimator_recovers_a_known_offset_from_the_first_scan() -> None:
     pf = _filter()
     errors = _drive(pf, 6.0, 160)
-    assert pf.rss_offset_db == pytest.approx(6.0, abs=1.0)
+    assert pf.rss_offset_db == pytest.approx(6.0, abs=1.5)  # the grid is 1 dB
+    assert pf.offset_estimator.source == "belief"
     assert np.mean(errors[-60:]) < 1.0  # global localisation went through
 
 
@@ -116,10 +117,10 @@ def test_persisted_offset_is_applied_at_once_and_round_trips() -> None:
 
 
 def test_uji_replay_recovers_the_added_offset() -> None:
-    """The real UJI month-02 walk (floor 5, first 150 scans) with +8 dB added to every
-    detected reading: the estimate moves by the added 8 dB (the walk's own offset against
-    its survey, a couple of dB, is in both)."""
-    walk = uji.walk(5).select(np.arange(150))
+    """The real UJI month-02 walk (floor 5) with +8 dB added to every detected reading: the
+    estimate moves by the added 8 dB (the walk's own offset against its survey, a couple of
+    dB, is in both)."""
+    walk = uji.walk(5)
     train = uji.training(5)
     radio_map = RadioMap.from_samples(train.xy_m, list(train.bssids), train.rss_dbm)
     _, odom = real_uji.walk_odometry(walk.xy_m, np.random.default_rng(0))
@@ -131,7 +132,8 @@ def test_uji_replay_recovers_the_added_offset() -> None:
                 pf.predict(*(float(v) for v in odom[k - 1]))
             pf.update({b: v + add_db for b, v in walk.scan(k).items()})
             pf.estimate()
-        found.append(pf.offset_estimator.mode_db)
+        assert pf.offset_estimator.source == "belief"
+        found.append(pf.rss_offset_db)
     assert found[1] - found[0] == pytest.approx(8.0, abs=1.5), found
 
 
