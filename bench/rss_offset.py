@@ -4,10 +4,9 @@ Data: ``../shared/data/uji_longterm/MM/`` (months 01-15 of the UJI library long-
 dataset, CC-BY-4.0, see its README.md), files ``NNNxxx.csv.gz``. Per month ``MM`` (default
 02-15), floor (3 and 5) and seed, the walk ``tst04`` of that month runs through
 ``bench.real_uji.run_walk`` (1,000 particles, global start, odometry from consecutive truth
-with 5 % noise) on:
+with 5 % noise), the offset estimate on (``rss_offset="estimate"``) or off, on:
 
-* ``no_offset``: the month's own map (``trn01``), the walk as measured, the filter's
-  defaults (offset estimate on);
+* ``no_offset``: the month's own map (``trn01``), the walk as measured, estimate on;
 * ``no_offset_off``: the same with ``rss_offset="off"`` (the filter before issue 14);
 * ``with_estimate``: the same map, ``--offset-db`` (default +8 dB) added to every detected
   reading of the walk (a robot adapter that reads hotter than the survey phone), estimate on;
@@ -42,6 +41,8 @@ from bench.common import emit, machine, parser
 
 DATA_DIR = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "uji_longterm"
 CASES = ("no_offset", "no_offset_off", "with_estimate", "without_estimate", "stale", "stale_off")
+ON = {"rss_offset": "estimate"}
+OFF = {"rss_offset": "off"}
 TARGET_OFFSET_RATIO = 1.15
 TARGET_STALE_RATIO = 1.5
 
@@ -128,12 +129,12 @@ def run(
             walk = tst.on_floor(floor).in_time_order()
             hot = _shifted(walk, offset_db)
             runs = {
-                "no_offset": (fresh, walk, {}),
-                "no_offset_off": (fresh, walk, {"rss_offset": "off"}),
-                "with_estimate": (fresh, hot, {}),
-                "without_estimate": (fresh, hot, {"rss_offset": "off"}),
-                "stale": (stale, walk, {}),
-                "stale_off": (stale, walk, {"rss_offset": "off"}),
+                "no_offset": (fresh, walk, ON),
+                "no_offset_off": (fresh, walk, OFF),
+                "with_estimate": (fresh, hot, ON),
+                "without_estimate": (fresh, hot, OFF),
+                "stale": (stale, walk, ON),
+                "stale_off": (stale, walk, OFF),
             }
             for case in cases:
                 m, w, opts = runs[case]

@@ -101,10 +101,11 @@ class FilterOptions:
             has moved ``converged_heading_after_m`` since the last reset (a moving robot's
             heading matters and can be known), also a concentrated heading there: mean
             resultant length at least ``converged_heading_r`` (0.9: about 26 degrees).
-        rss_offset: ``"estimate"`` (default) estimates the receiver's RSS offset against the
-            map online, pose-free (:mod:`haskond.rssoffset`), and subtracts it from every
-            reading before scoring (``rss_offset_db``); ``"off"`` (paper) scores the
-            readings as they come.
+        rss_offset: ``"estimate"`` estimates the receiver's RSS offset against the map
+            online (:mod:`haskond.rssoffset`) and subtracts it from every reading before
+            scoring (``rss_offset_db``); ``"off"`` (default for now, and the paper) scores
+            the readings as they come (``docs/filter.md``: it costs UJI month 02's own
+            walk accuracy).
     """
 
     resampling: Literal["systematic", "multinomial"] = "systematic"
@@ -134,7 +135,7 @@ class FilterOptions:
     converged_support: float = 0.9
     converged_heading_after_m: float = 0.5
     converged_heading_r: float = 0.9
-    rss_offset: Literal["estimate", "off"] = "estimate"
+    rss_offset: Literal["estimate", "off"] = "off"
 
     @classmethod
     def paper(cls) -> FilterOptions:
@@ -149,7 +150,6 @@ class FilterOptions:
             cov_spread_factor=1.0,
             cov_still_scans=1,
             cov_map_factor=0.0,
-            rss_offset="off",
         )
 
 

@@ -45,7 +45,9 @@ def _drive(pf: ParticleFilter, offset_db: float, steps: int, seed: int = 1) -> l
 
 
 def _filter(**kw: object) -> ParticleFilter:
-    return ParticleFilter(paper_world(0).radio_map(), 500, seed=3, **kw)
+    return ParticleFilter(
+        paper_world(0).radio_map(), 500, seed=3, **{"rss_offset": "estimate", **kw}
+    )
 
 
 def test_estimator_recovers_a_known_offset_from_the_first_scan() -> None:
@@ -77,8 +79,10 @@ def test_option_off_never_estimates() -> None:
         _filter(rss_offset="sometimes")
 
 
-def test_paper_preset_has_no_offset_estimate() -> None:
-    assert ParticleFilter(paper_world(0).radio_map(), 10, paper=True).options.rss_offset == "off"
+def test_default_and_paper_have_no_offset_estimate() -> None:
+    for paper in (False, True):
+        pf = ParticleFilter(paper_world(0).radio_map(), 10, paper=paper)
+        assert pf.options.rss_offset == "off" and not pf.offset_estimator.enabled
 
 
 def test_a_wrong_converged_pose_does_not_teach_a_wrong_offset() -> None:
@@ -126,7 +130,7 @@ def test_uji_replay_recovers_the_added_offset() -> None:
     _, odom = real_uji.walk_odometry(walk.xy_m, np.random.default_rng(0))
     found = []
     for add_db in (0.0, 8.0):
-        pf = ParticleFilter(radio_map, 300, seed=1)
+        pf = ParticleFilter(radio_map, 300, seed=1, rss_offset="estimate")
         for k in range(len(walk)):
             if k:
                 pf.predict(*(float(v) for v in odom[k - 1]))
