@@ -160,3 +160,17 @@ def test_an_ap_given_twice_counts_once() -> None:
     scan[f" {b.upper()} "] = -50.0
     assert pf.update(scan)
     assert pf.stats.duplicate_aps == 1
+
+
+def test_bench_rss_offset_runs_and_sees_the_added_offset() -> None:
+    from bench import rss_offset
+
+    if not (rss_offset.DATA_DIR / "02").is_dir():
+        pytest.skip("no UJI long-term data next to the checkout")
+    result = rss_offset.run(
+        [2], [0], floors=[5], n_particles=200, cases=("no_offset", "with_estimate")
+    )
+    cases = result["cases"]
+    assert cases["with_estimate"]["runs"] == cases["no_offset"]["runs"] == 1
+    assert cases["with_estimate"]["rss_offset_db"] > cases["no_offset"]["rss_offset_db"] + 5.0
+    assert set(result["ratios"]) == {"with_estimate_vs_no_offset", "with_estimate_target"}
