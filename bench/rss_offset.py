@@ -20,7 +20,7 @@ of ``bench/real_uji.py``), pooled over the months and seeds per floor and over b
 14): ``with_estimate`` <= 1.15 x ``no_offset``; ``stale`` <= 1.5 x ``no_offset`` (fresh).
 
     python bench/rss_offset.py [--months 2 3 ... 15] [--seeds 0 1 2] [--floors 3 5]
-        [--particles 1000] [--offset-db 8] [--cases ...] [--json]
+        [--particles 1000] [--offset-db 8] [--cases ...] [--data-dir DIR] [--json]
 """
 
 from __future__ import annotations
@@ -200,6 +200,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--particles", type=int, default=1000)
     ap.add_argument("--offset-db", type=float, default=8.0)
     ap.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
+    ap.add_argument("--data-dir", type=Path, default=DATA_DIR, help="folder of MM/ month folders")
     args = ap.parse_args(argv)
     if any(not 1 <= m <= 15 for m in args.months):
         ap.error("--months must be in 1..15")
