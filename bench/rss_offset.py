@@ -204,7 +204,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if any(not 1 <= m <= 15 for m in args.months):
         ap.error("--months must be in 1..15")
-    result = run(args.months, args.seeds, args.floors, args.particles, args.offset_db, args.cases)
+    if not (args.data_dir / "01").is_dir():
+        ap.error(f"no UJI long-term data in {args.data_dir} (month folders 01..15)")
+    result = run(
+        args.months,
+        args.seeds,
+        args.floors,
+        args.particles,
+        args.offset_db,
+        args.cases,
+        args.data_dir,
+    )
     emit(result, args.json, _text(result))
 
 
