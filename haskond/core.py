@@ -291,7 +291,10 @@ class Localizer:
         est = self.filter.estimate()
         self._map_swaps += 1
         seed = None if self._seed is None else [self._seed, self._map_swaps]
+        offset_db = self.filter.rss_offset_db
         self.filter = ParticleFilter(radio_map, self.filter.n, seed, **self._filter_options)
+        if self.filter.options.rss_offset == "estimate":  # the receiver's, not the map's
+            self.filter.set_rss_offset(offset_db)
         self.map = radio_map
         self._known = frozenset(radio_map.bssids)
         cov = np.array(est.cov, dtype=np.float64)

@@ -126,6 +126,7 @@ class Daemon:
         self._reload = threading.Event()
         self.offset_s = 0.0  # wall minus monotonic, taken once
         self.localizer: Localizer | None = None
+        self._saved_rss_offset: float | None = None  # read with the saved pose at the start
         self.maps = MapSource(Path(cfg.state.dir), clock=clock, wall_clock=wall_clock)
         self._reload_pending = False  # a SIGHUP's load runs: READY=1 follows its result
         self.inputs = Inputs(cfg, self.queue, self._put, self.stats)
@@ -224,6 +225,9 @@ class Daemon:
             map_resolver=self._map_swapped_in,
         )
         restart = self._restart_belief()
+        saved_offset = self._saved_rss_offset
+        if saved_offset is not None and self.localizer.filter.options.rss_offset == "estimate":
+            self.localizer.filter.set_rss_offset(saved_offset)  # the receiver's: kept
         if cfg.konsens.enabled:
             self.contrib = Contributions(cfg, self.offset_s)
             self.contrib.start()
@@ -278,6 +282,8 @@ class Daemon:
         """Where a restart starts: the saved pose as a reset to apply (None: global
         localisation); sets ``started_from``."""
         saved = read_saved(Path(self.cfg.state.dir) / STATE_FILE)
+        # the receiver's offset does not depend on the map or the pose's age
+        self._saved_rss_offset = None if saved is None else saved.rss_offset_db
         initial, why = restart_belief(
             saved,
             robot=self.cfg.robot.id,
@@ -511,6 +517,7 @@ class Daemon:
             **self.maps.status(),
             "n_particles": loc.filter.n,
             "ess": loc.filter.ess,
+            "rss_offset_db": loc.filter.rss_offset_db,
             "pose_rate_hz": self.publisher.rate.hz(now),
             "started_from": self.started_from,
             "konsens": None if self.contrib is None else self.contrib.snapshot(),
@@ -541,7 +548,16 @@ class Daemon:
             rec.pose.y,
             rec.pose.theta,
             tuple(float(v) for v in rec.pose.cov.reshape(-1)),
+            self._rss_offset_to_save(),
         )
+
+    def _rss_offset_to_save(self) -> float | None:
+        """The filter's receiver RSS offset (dB) to persist with the pose; None when the
+        estimate is off (the state file then stays as before the offset existed)."""
+        loc = self.localizer
+        if loc is None or loc.filter.options.rss_offset != "estimate":
+            return None
+        return float(loc.filter.rss_offset_db)
 
     def _persist(self) -> None:
         """Hand the last converged pose, if new, to the state writer (the fsync is not the

@@ -45,6 +45,7 @@ from haskond.pose import Pose
 from haskond.radiomap import RadioMap
 from haskond.recovery import Recovery
 from haskond.resample import Resampler
+from haskond.rssoffset import RssOffsetEstimator
 
 F32 = np.float32
 TWO_PI = 2.0 * math.pi
@@ -113,6 +114,11 @@ class FilterOptions:
             chosen on WiFine's validation rides (``docs/filter.md``, *Floors*).
         floor_transition_p: on a map that declares transition areas, that probability for
             a particle inside one (on one of its two floors); 0 elsewhere.
+        rss_offset: ``"estimate"`` estimates the receiver's RSS offset against the map
+            online (:mod:`haskond.rssoffset`) and subtracts it from every reading before
+            scoring (``rss_offset_db``); ``"off"`` (default for now, and the paper) scores
+            the readings as they come (``docs/filter.md``: it costs UJI month 02's own
+            walk accuracy).
     """
 
     resampling: Literal["systematic", "multinomial"] = "systematic"
@@ -144,6 +150,7 @@ class FilterOptions:
     converged_heading_r: float = 0.9
     floor_switch_p: float = 0.03
     floor_transition_p: float = 0.25
+    rss_offset: Literal["estimate", "off"] = "off"
 
     @classmethod
     def paper(cls) -> FilterOptions:
@@ -174,6 +181,7 @@ class FilterStats:
     injected: int = 0
     capped_updates: int = 0
     invalid_rss: int = 0
+    duplicate_aps: int = 0
 
 
 _FILTER_FIELDS = {f.name for f in fields(FilterOptions)}
@@ -278,6 +286,29 @@ class ParticleFilter:
             noise=fo.noise,
         )
         self._ap_index = radio_map.ap_index()
+        self._in_scan = np.zeros(radio_map.n_aps, bool)
+        if fo.rss_offset not in ("estimate", "off"):
+            raise ValueError(f"rss_offset must be 'estimate' or 'off', got {fo.rss_offset!r}")
+        # the offset estimate reads one floor's model; on a map with floors it is not yet
+        # supported (an inert estimator keeps the update's code path the same)
+        single = getattr(self.model, "models", [self.model])[0]
+        if fo.rss_offset == "estimate" and single is not self.model:
+            raise ValueError("rss_offset='estimate' is not supported on a map with floors yet")
+        probe_units = single.units[n:]
+        self.offset_estimator = RssOffsetEstimator(
+            single.expected_rss_dbm[probe_units],
+            single.sigma_dbm[probe_units],
+            single.expected_rss_dbm,
+            single.sigma_dbm,
+            enabled=fo.rss_offset == "estimate",
+            nu=self.measurement_options.nu,
+            k_eff=self.measurement_options.k_eff,
+        )
+        m = min(n, self.offset_estimator.belief_points)
+        self._belief_idx = np.linspace(0, n - 1, m).astype(np.intp)  # a fixed spread sample
+        self._belief_units = np.empty(m, np.intp)
+        self._belief_w = np.empty(m, F32)
+        self._belief_ok = False  # the last estimate was converged: its belief may teach
         spacing_m = radio_map.median_spacing_m()
         self.recovery = Recovery(
             n,
@@ -355,6 +386,18 @@ class ParticleFilter:
     def ess(self) -> float:
         """Effective sample size ``1 / sum(w^2)``, in [1, N]."""
         return float(min(self.n, max(1.0, 1.0 / float(np.dot(self._w, self._w)))))
+
+    @property
+    def rss_offset_db(self) -> float:
+        """The receiver's RSS offset (dB, readings minus map) subtracted from every reading
+        before scoring; 0.0 while unknown or with ``rss_offset="off"``."""
+        return self.offset_estimator.offset_db
+
+    def set_rss_offset(self, offset_db: float | None, weight_scans: float = 4.0) -> None:
+        """Start the offset estimate from ``offset_db`` (a persisted one; None forgets it),
+        as if ``weight_scans`` scans had said so. A pose reset keeps the offset: it is the
+        receiver's, not the place's."""
+        self.offset_estimator.reset(offset_db, weight_scans)
 
     @property
     def log_evidence(self) -> float:
@@ -443,6 +486,7 @@ class ParticleFilter:
         self._still_scans = 0
         self.estimator.reset()
         self.recovery.reset()
+        self._belief_ok = False
 
     def _clamp(self) -> None:
         b = self._buf
@@ -474,12 +518,14 @@ class ParticleFilter:
 
         BSSIDs the map does not know are ignored and counted (``stats.unknown_bssids``);
         readings that are NaN are skipped, ones outside -150..30 dBm skipped and counted
-        (``stats.invalid_rss``).
+        (``stats.invalid_rss``); an AP given twice (two spellings of its BSSID) counts once,
+        with its first reading (``stats.duplicate_aps``).
         A scan sharing no AP with the map leaves the filter unchanged and returns False.
         Weights that all underflow are reset to uniform (``stats.weight_resets``).
         """
         model = self.model
         index = self._ap_index
+        in_scan = self._in_scan
         aps: list[int] = []
         values: list[float] = []
         for bssid, dbm in rss.items():
@@ -493,8 +539,13 @@ class ParticleFilter:
                 if dbm is not None and not math.isnan(dbm):
                     self.stats.invalid_rss += 1
                 continue
+            if in_scan[j]:  # one AP under two spellings: the first reading counts
+                self.stats.duplicate_aps += 1
+                continue
+            in_scan[j] = True
             aps.append(j)
             values.append(dbm)
+        in_scan[aps] = False
         k = len(aps)
         if k == 0:
             self.stats.no_common_ap += 1
@@ -504,6 +555,13 @@ class ParticleFilter:
             self._still_scans, self._still_m = 1, 0.0  # a new place: its own map error
         else:
             self._still_scans += 1
+        offset = self.offset_estimator
+        raw = values
+        if offset.enabled:
+            offset.observe(aps, raw, 1.0 / self._still_scans)  # raw readings, pose-free
+            if offset.offset_db != 0.0:
+                o = offset.offset_db
+                values = [v - o for v in raw]
         model.set_scan_all(aps, values)
         if self._units_stale:
             model.units_of(self._buf[:2])
@@ -541,6 +599,11 @@ class ParticleFilter:
             return True
         self._last_log_evidence = peak + math.log(total) - log_scale
         inject = self._recovery_count(ll_all[self.n :])
+        if offset.enabled and self._belief_ok and not inject:
+            # a converged belief that explains the scan teaches the offset (unbiased)
+            model.particle_units.take(self._belief_idx, out=self._belief_units, mode="clip")
+            w.take(self._belief_idx, out=self._belief_w, mode="clip")
+            offset.observe_belief(aps, raw, self._belief_units, self._belief_w)
         ess = total * total / float(np.dot(w, w))
         if inject or ess < self.options.resample_threshold * self.n:
             self._resample(inject)  # the resampler takes unnormalised weights
@@ -613,11 +676,13 @@ class ParticleFilter:
             pose = self.estimator.estimate(
                 self._buf, self._w, self.ess, self._travel_m, self._still_scans
             )
+            self._belief_ok = pose.converged  # lets a converged belief teach the RSS offset
             return pose if self._only_floor is None else replace(pose, floor=self._only_floor)
         best, w_best = floors.majority(self._w)
         pose = self.estimator.estimate(
             self._buf, w_best, self.ess, self._travel_m, self._still_scans
         )
+        self._belief_ok = pose.converged
         return replace(pose, floor=int(floors.ids[best]))
 
 
