@@ -791,7 +791,8 @@ def test_survey_as_a_plain_user_on_the_default_state_dir(tmp_path: Path) -> None
     drop = "os.setgroups([]); os.setgid(65534); os.setuid(65534)" if root else "pass"
     if not root and os.access(default if default.exists() else default.parent, os.W_OK):
         pytest.skip(f"{default} is writable by this user")
-    code = ("import os, sensdug.cli as c, sensdug.agent\nc.sensdug_parser().format_help()\n"
+    code = ("import os, sensdug.cli as c, sensdug.agent, sensdug.outbox\n"
+            "c.sensdug_parser().format_help()\n"
             f"{drop}\nraise SystemExit(c.sensdug_main())")  # fmt: skip
     r = subprocess.run([sys.executable, "-c", code, "survey", "--x", "1", "--y", "2",
                         "--scans", "1"], capture_output=True, text=True, timeout=60,
