@@ -49,7 +49,7 @@ INBOX = 10_000
 SEND_BUFFER_BYTES = 64 * 1024
 """Kernel send buffer of an event stream: a stalled browser holds this much, not megabytes."""
 WRITE_TIMEOUT_S = 10.0
-BATCH_S = 0.05
+BATCH_S = 0.1
 """Messages arriving within this are sent to the pages together (latency <= this)."""
 RETRY_MS = 1000
 STATIC = {
