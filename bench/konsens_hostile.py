@@ -33,6 +33,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `python bench/...` works
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
+import argparse
 import contextlib
 import json
 import os
@@ -255,30 +256,36 @@ def run(args: Any, uri: str) -> dict[str, Any]:
             fds0, rss0 = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
             alone = good_run(link, args.agents, args.messages)
             log(f"alone: {alone}")
-            stop = threading.Event()
-            counts = dict.fromkeys(KINDS, 0)
-            stuck = [threading.Event() for _ in range(args.hostile)]
-            bad = [threading.Thread(target=hostile, daemon=True,  # a failed run ends them too
-                                    args=(i % len(KINDS), link, stop, counts, stuck[i]))
-                   for i in range(args.hostile)]  # fmt: skip
+            # the hostile clients run in a process of their own: in this one they would
+            # share the good clients' interpreter (GIL, TLS work) and slow the measuring side
             t_bad = time.perf_counter()
-            for th in bad:
-                th.start()
-            # the non-readers' bursts (answered until back-pressure stops them) are over
-            all_stuck = wait_until(lambda: all(e.is_set() for e in stuck), args.max_s)
-            burst_s = time.perf_counter() - t_bad
-            log(f"non-readers stuck: {all_stuck} after {burst_s:.1f} s")
-            time.sleep(args.settle_s)  # and what they queued is written; the rest hold on
-            fds_during = proc_conns(proc.pid, port)
+            child = subprocess.Popen(
+                [sys.executable, str(Path(__file__).resolve()), "--hostile-child", str(port),
+                 "--hostile", str(args.hostile), "--max-s", str(args.max_s),
+                 *(["--cert", str(cert)] if cert else [])],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            )  # fmt: skip
+            assert child.stdin is not None and child.stdout is not None
             try:
-                under = good_run(link, args.agents, args.messages)
+                # the non-readers' bursts (answered until back-pressure stops them) are over
+                all_stuck = child.stdout.readline().strip() == "stuck"
+                burst_s = time.perf_counter() - t_bad
+                log(f"non-readers stuck: {all_stuck} after {burst_s:.1f} s")
+                time.sleep(args.settle_s)  # and what they queued is written; the rest hold on
+                fds_during = proc_conns(proc.pid, port)
+                try:
+                    under = good_run(link, args.agents, args.messages)
+                finally:
+                    rss_during = proc_rss_mb(proc.pid)
+                    child.stdin.write("stop\n")
+                    child.stdin.flush()
+                log(f"under attack: {under}")
+                counts = json.loads(child.stdout.readline() or "{}")
+                child.wait(args.max_s + 10)
             finally:
-                rss_during = proc_rss_mb(proc.pid)
-                stop.set()
-            log(f"under attack: {under}")
-            deadline = time.monotonic() + args.max_s  # one bound for all of them
-            for th in bad:
-                th.join(max(0.0, deadline - time.monotonic()))
+                if child.poll() is None:
+                    child.kill()
+                    child.wait(30)
             back = wait_until(lambda: proc_conns(proc.pid, port) <= fds0, args.max_s)
             fds1, rss1 = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
             again = good_run(link, args.agents, args.messages)
@@ -319,7 +326,39 @@ def run(args: Any, uri: str) -> dict[str, Any]:
     }
 
 
+def hostile_child(port: int, cert: str | None, n: int, max_s: float) -> None:
+    """The hostile clients in this process, for ``run``: prints ``stuck`` (or ``not
+    stuck`` after ``max_s``) once every non-reader is stuck, then runs them until a line
+    on stdin, then prints the connection counts as one JSON line."""
+    link = Link(port, Path(cert) if cert else None)
+    stop = threading.Event()
+    counts = dict.fromkeys(KINDS, 0)
+    stuck = [threading.Event() for _ in range(n)]
+    bad = [threading.Thread(target=hostile, daemon=True,
+                            args=(i % len(KINDS), link, stop, counts, stuck[i]))
+           for i in range(n)]  # fmt: skip
+    for th in bad:
+        th.start()
+    ok = wait_until(lambda: all(e.is_set() for e in stuck), max_s)
+    print("stuck" if ok else "not stuck", flush=True)
+    sys.stdin.readline()
+    stop.set()
+    deadline = time.monotonic() + max_s  # one bound for all of them
+    for th in bad:
+        th.join(max(0.0, deadline - time.monotonic()))
+    print(json.dumps(counts), flush=True)
+
+
 def main() -> None:
+    if "--hostile-child" in sys.argv:
+        c = argparse.ArgumentParser()
+        c.add_argument("--hostile-child", type=int, required=True)
+        c.add_argument("--hostile", type=int, required=True)
+        c.add_argument("--max-s", type=float, required=True)
+        c.add_argument("--cert")
+        a = c.parse_args()
+        hostile_child(a.hostile_child, a.cert, a.hostile, a.max_s)
+        return
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, default=4, help="good clients")
     p.add_argument("--messages", type=int, default=300, help="messages per good client")
