@@ -194,8 +194,10 @@ def test_live_contributions_survive_a_konsens_outage_and_the_map_refreshes(
             jsonschema.validate(up, status_schema)
 
             # refresh_s: a changed map file is picked up by itself, the pose kept
+            # the first converged pose: every contribution after it is scored below (the
+            # latest one could postdate every scan acked by the end of the run)
             converged = h.sub.wait_for(
-                lambda: [m for m in h.poses() if m["converged"]][-1:], "a converged pose"
+                lambda: [m for m in h.poses() if m["converged"]][:1], "a converged pose"
             )
             old_hash = h.statuses()[-1]["map_hash"]
             changed = RadioMap.load(h.map_path)
