@@ -25,7 +25,6 @@ of ``bench/real_uji.py``), pooled over the months and seeds per floor and over b
 
 from __future__ import annotations
 
-import gzip
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -47,23 +46,9 @@ TARGET_OFFSET_RATIO = 1.15
 TARGET_STALE_RATIO = 1.5
 
 
-def _table(path: Path, dtype: type) -> np.ndarray:
-    with gzip.open(path, "rt") as f:
-        return np.loadtxt(f, delimiter=",", dtype=dtype, ndmin=2 if dtype is float else 1)
-
-
 def load_month_set(month: int, name: str, data_dir: Path = DATA_DIR) -> uji.Samples:
     """Set ``name`` (``trn01``, ``tst04``) of month ``month`` (1-15) as ``uji.Samples``."""
-    d = data_dir / f"{month:02d}"
-    rss = _table(d / f"{name}rss.csv.gz", float)
-    crd = _table(d / f"{name}crd.csv.gz", float)
-    tms = _table(d / f"{name}tms.csv.gz", np.int64).reshape(-1)
-    ids = _table(d / f"{name}ids.csv.gz", np.int64).reshape(-1)
-    if crd.shape[1] != 3 or not rss.shape[0] == crd.shape[0] == tms.shape[0] == ids.shape[0]:
-        raise ValueError(f"{d}/{name}: files disagree")
-    rss[rss == uji.NOT_DETECTED_DBM] = np.nan
-    bssids = tuple(uji.ap_bssid(j) for j in range(rss.shape[1]))
-    return uji.Samples(crd[:, :2].copy(), crd[:, 2].astype(np.int64), rss, tms, ids, bssids)
+    return uji.load_set(name, data_dir / f"{month:02d}", suffix=".csv.gz")
 
 
 def _map(train: uji.Samples) -> Any:
