@@ -628,3 +628,39 @@ def test_https_with_a_password(tmp_path: Path) -> None:
         plain.close()
     finally:
         server.stop()
+
+
+def test_a_tls_page_that_reads_late_gets_every_pose_intact(tmp_path: Path) -> None:
+    """The pump writes event streams without blocking: over TLS, a page whose socket is full
+    (it has not read yet) keeps its backlog, and the retried writes deliver every pose
+    once, in order and intact, when it reads (more bytes than the socket buffers hold)."""
+    from realparts_konsens import client_context, make_cert
+
+    cert, key = make_cert(tmp_path)
+    server = start_view(None, tls_cert=str(cert), tls_key=str(key), client_queue=1000)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    raw.connect(("127.0.0.1", port_of(server)))
+    s = client_context(cert).wrap_socket(raw, server_hostname="127.0.0.1")
+    n = 800  # 800 batches of ~0.5 kB: more than the kernel's buffers (64 kB each way, doubled)
+    try:
+        s.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
+        wait_for(lambda: server.hub.n_clients == 1, "the event stream")
+        for i in range(1, n + 1):
+            server.hub.add_pose("robot1", PoseFix.from_doc(pose_doc("robot1", 1.0, 2.0, i)), 0.0)
+        assert server.hub.n_clients == 1  # behind, but not dropped
+        f = s.makefile("rb")
+        seqs: list[int] = []
+        name = ""
+        while len(seqs) < n:
+            line = f.readline()
+            assert line, "the stream ended early"
+            if line.startswith(b"event: "):
+                name = line[7:].strip().decode()
+            elif line.startswith(b"data: ") and name == "pose":
+                seqs.append(json.loads(line[6:])["seq"])
+    finally:
+        s.close()
+        server.stop()
+    assert seqs == list(range(1, n + 1))
+    assert server.hub.stats_dict()["clients_dropped"] == 0

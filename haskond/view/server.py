@@ -2,16 +2,20 @@
 Events out, the page's static files from the package.
 
 [IO] Threads: paho's network thread only enqueues (bounded inbox); one pump thread turns
-messages into page events (:class:`haskond.view.state.ViewState`, under one lock) and puts
-the encoded bytes into every client's bounded queue without ever blocking; one thread per
-HTTP connection (``ThreadingHTTPServer``) writes its client's queue to its socket. A client
-whose queue is full (it reads too slowly) is dropped, so the publisher side never waits
-for a browser. Keep-alive ``stats`` events go out every :data:`TICK_S`.
+each :data:`BATCH_S` of messages into page events (:class:`haskond.view.state.ViewState`,
+under one lock) and writes the encoded bytes to every event stream's non-blocking socket
+itself (one wake-up per batch for all clients: no thread hand-off per client, which was
+most of the view's CPU); what a socket does not take at once waits in that client's
+bounded backlog. A client with more than ``client_queue`` batches waiting (it reads too
+slowly) is dropped, so the publisher side never waits for a browser. One thread per HTTP
+connection (``ThreadingHTTPServer``) serves requests; an event stream's thread only waits
+for its stream to end. Keep-alive ``stats`` events go out every :data:`TICK_S`.
 """
 
 from __future__ import annotations
 
 import base64
+import collections
 import contextlib
 import hmac
 import json
@@ -43,14 +47,18 @@ log = logging.getLogger(__name__)
 TICK_S = 2.0
 """A ``stats`` event at least this often: the page's sign of life (stale after 3 ticks)."""
 CLIENT_QUEUE = 256
-"""Events waiting for one client at most; beyond that the client is dropped."""
+"""Batches waiting for one client at most; beyond that the client is dropped."""
 INBOX = 10_000
 """MQTT messages waiting for the pump at most (paho's thread drops the newest beyond)."""
 SEND_BUFFER_BYTES = 64 * 1024
 """Kernel send buffer of an event stream: a stalled browser holds this much, not megabytes."""
-WRITE_TIMEOUT_S = 10.0
+MAX_BACKLOG_BYTES = 1 << 20
+"""Bytes waiting for one client at most (besides ``client_queue`` batches)."""
+HEADER_TIMEOUT_S = 10.0
 BATCH_S = 0.1
 """Messages arriving within this are sent to the pages together (latency <= this)."""
+IDLE_POLL_S = 0.2
+"""With no messages, the pump wakes this often (broker reconnects, stop)."""
 RETRY_MS = 1000
 STATIC = {
     "/": ("index.html", "text/html; charset=utf-8"),
@@ -74,11 +82,49 @@ def static_files() -> dict[str, bytes]:
 
 
 class _Client:
-    __slots__ = ("dropped", "q")
+    """One event stream: its socket (non-blocking once registered) and the bytes it has not
+    taken yet. Only called under the hub's lock."""
 
-    def __init__(self, maxsize: int) -> None:
-        self.q: queue.Queue[bytes | None] = queue.Queue(maxsize)
+    __slots__ = ("backlog", "batches", "done", "dropped", "sock")
+
+    def __init__(self, sock: socket.socket | None) -> None:
+        self.sock = sock
+        self.backlog = bytearray()
+        self.batches: collections.deque[int] = collections.deque()  # end offsets in backlog
+        self.done = threading.Event()
         self.dropped = False
+
+    def feed(self, data: bytes, max_batches: int) -> bool:
+        """Queue ``data`` and send what the socket takes now; False when the client must go
+        (too far behind, or its socket failed)."""
+        if data:
+            self.backlog += data
+            self.batches.append(len(self.backlog))
+        if self.behind(max_batches):
+            return False
+        if not self.backlog or self.sock is None:
+            return True
+        try:
+            # a TLS retry after SSLWantWriteError passes the same bytes again (with more
+            # appended): OpenSSL allows that with the moving-buffer mode CPython sets
+            n = self.sock.send(self.backlog)
+        except (BlockingIOError, ssl.SSLWantWriteError, ssl.SSLWantReadError):
+            return True
+        except (OSError, ValueError):
+            return False
+        del self.backlog[:n]
+        while self.batches and self.batches[0] <= n:
+            self.batches.popleft()
+        for i in range(len(self.batches)):
+            self.batches[i] -= n
+        return True
+
+    def behind(self, max_batches: int) -> bool:
+        """Whether the client is too far behind to keep."""
+        return len(self.batches) > max_batches or len(self.backlog) > MAX_BACKLOG_BYTES
+
+    def close(self) -> None:
+        self.done.set()
 
 
 @dataclass(slots=True)
@@ -104,21 +150,35 @@ class Hub:
         self._clients: list[_Client] = []
         self.extra: Callable[[], dict[str, Any]] = dict
 
-    def connect(self) -> tuple[_Client, bytes]:
-        """A new client and its first bytes (the snapshot), atomically: no event is missed
-        or sent twice between the two."""
-        c = _Client(self.client_queue)
+    def connect(self, sock: socket.socket | None) -> _Client:
+        """Register a new event stream on ``sock`` (non-blocking from now on) and send it the
+        snapshot first, atomically: no event is missed or sent twice between the two.
+        ``sock`` None: a client that only collects (tests)."""
+        c = _Client(sock)
         with self.lock:
             snap = self.state.snapshot()
             snap[1]["stats"] = self._stats_locked()
             first = f"retry: {RETRY_MS}\n\n".encode() + encode_event(snap)
             self._clients.append(c)
             self.stats.clients_total += 1
-        return c, first
+            if sock is not None:
+                sock.setblocking(False)
+            if not c.feed(first, self.client_queue):
+                self._drop_locked(c, "its socket failed")
+        return c
 
     def disconnect(self, c: _Client) -> None:
         with self.lock, contextlib.suppress(ValueError):
             self._clients.remove(c)
+
+    def _drop_locked(self, c: _Client, why: str) -> None:
+        with contextlib.suppress(ValueError):
+            self._clients.remove(c)
+        c.close()
+        if why == "too slow":
+            c.dropped = True
+            self.stats.clients_dropped += 1
+            log.warning("view: a client too slow to keep up was dropped")
 
     @property
     def n_clients(self) -> int:
@@ -131,13 +191,8 @@ class Hub:
         data = b"".join(encode_event(e) for e in events)
         self.stats.events += len(events)
         for c in list(self._clients):
-            try:
-                c.q.put_nowait(data)
-            except queue.Full:
-                c.dropped = True
-                self._clients.remove(c)
-                self.stats.clients_dropped += 1
-                log.warning("view: a client too slow to keep up was dropped")
+            if not c.feed(data, self.client_queue):
+                self._drop_locked(c, "too slow" if c.behind(self.client_queue) else "gone")
 
     def _stats_locked(self) -> dict[str, Any]:
         s = self.state.stats()
@@ -189,8 +244,7 @@ class Hub:
     def close_all(self) -> None:
         with self.lock:
             for c in self._clients:
-                with contextlib.suppress(queue.Full):
-                    c.q.put_nowait(None)
+                c.close()
             self._clients.clear()
 
 
@@ -271,7 +325,7 @@ class ViewServer:
                     dirty = True
             now = time.monotonic()
             try:
-                first = self._inbox.get(timeout=max(0.0, min(0.2, next_tick - now)))
+                first = self._inbox.get(timeout=max(0.0, min(IDLE_POLL_S, next_tick - now)))
             except queue.Empty:
                 pass
             else:
@@ -418,24 +472,15 @@ class _Handler(BaseHTTPRequestHandler):
         hub = self.view.hub
         with contextlib.suppress(OSError):
             self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
-        self.connection.settimeout(WRITE_TIMEOUT_S)
+        self.connection.settimeout(HEADER_TIMEOUT_S)  # non-blocking once registered
         self.send_response(200)
         self.send_header("Content-Type", "text/event-stream")
         self.send_header("Cache-Control", "no-store")
         self.send_header("X-Accel-Buffering", "no")
         self.end_headers()
-        client, first = hub.connect()
+        client = hub.connect(self.connection)
         try:
-            self.wfile.write(first)
-            self.wfile.flush()
-            while not client.dropped:
-                data = client.q.get()
-                if data is None:
-                    break
-                self.wfile.write(data)
-                self.wfile.flush()
-        except (OSError, ValueError):
-            pass  # the browser went away (or the write timed out)
+            client.done.wait()  # the pump writes this stream; this thread waits for its end
         finally:
             hub.disconnect(client)
             self.close_connection = True
