@@ -422,7 +422,7 @@ def _krige(
     alpha = np.linalg.solve(chol.T, np.linalg.solve(chol, y - prior))  # (L, A)
     mean = np.empty((points.shape[0], y.shape[1]))
     var = np.empty((points.shape[0], 1))
-    chunk = max(1, 2_000_000 // max(1, pos.shape[0]))
+    chunk = max(1, 250_000 // max(1, pos.shape[0]))  # (g, L) blocks of <= 2 MB: a low peak
     for s in range(0, points.shape[0], chunk):
         k_pl = kernel(_pairwise(points[s : s + chunk], pos), length)  # (g, L)
         mean[s : s + chunk] = prior + k_pl @ alpha

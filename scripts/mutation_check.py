@@ -347,6 +347,23 @@ MUTATIONS = (
         "the sign of ahead()'s dy'/dtheta Jacobian term flipped",
         ("tests/test_scan_timing.py",),
     ),
+    # --- lead ---
+    Mutation(
+        "krige-big-blocks",
+        "haskond/measurement.py",
+        r"chunk = max\(1, 250_000 //",
+        "chunk = max(1, 2_000_000 //",
+        "kriging in blocks of 2,000,000 elements again (a 5x transient peak)",
+        ("tests/test_memory.py",),
+    ),
+    Mutation(
+        "view-tls-want-write-drops",
+        "haskond/view/server.py",
+        r"except \(BlockingIOError, ssl\.SSLWantWriteError, ssl\.SSLWantReadError\):",
+        "except BlockingIOError:",
+        "a TLS event stream whose socket is full is dropped instead of keeping its backlog",
+        ("tests/test_view.py",),
+    ),
 )
 
 
