@@ -301,7 +301,17 @@ _MIN = {
     "konsens.min_interval_s": 0,
     "konsens.outbox_max_bytes": 65536,
 }
+_MAX = {  # beyond these a value is a typo or an attack, and would fail deep inside at start
+    "filter.particles": 1_000_000,
+    "konsens.window": 4096,
+    "mqtt.particles_max": 100_000,
+    "record.keep": 1000,
+    "serial.baud": 4_000_000,
+}
+MAX_DURATION_S = 30 * 86400.0
+"""Every ``*_s`` key at most this (30 days): larger ones overflow the OS's timeouts."""
 _CHOICES = {"mqtt.qos": (0, 1, 2)}
+MAX_HOST_CHARS = 253  # a DNS name's limit (RFC 1035)
 
 
 def parse_host_port(text: str, key: str = "address", any_port: bool = False) -> tuple[str, int]:
@@ -313,6 +323,8 @@ def parse_host_port(text: str, key: str = "address", any_port: bool = False) -> 
         raise ConfigError(f"{key}: expected HOST:PORT, got {text!r}")
     if host.startswith("[") and host.endswith("]"):
         host = host[1:-1]
+    if len(host) > MAX_HOST_CHARS or not host.isprintable() or " " in host:
+        raise ConfigError(f"{key}: {show(host)} is not a host name or address")
     return host, int(port)
 
 
@@ -342,6 +354,10 @@ def _check_range(path: str, value: Any) -> None:
         raise ConfigError(f"{path}: {show(value)} must be > 0")
     if path in _MIN and value < _MIN[path]:
         raise ConfigError(f"{path}: {show(value)} must be >= {_MIN[path]}")
+    if path in _MAX and value > _MAX[path]:
+        raise ConfigError(f"{path}: {show(value)} must be <= {_MAX[path]}")
+    if path.endswith("_s") and isinstance(value, int | float) and value > MAX_DURATION_S:
+        raise ConfigError(f"{path}: {show(value)} must be <= {MAX_DURATION_S:.0f} (30 days)")
     if path in _CHOICES and value not in _CHOICES[path]:
         allowed = ", ".join(map(str, _CHOICES[path]))
         raise ConfigError(f"{path}: {show(value)} is not one of {allowed}")

@@ -94,6 +94,38 @@ def test_filter_options_are_checked_against_the_filter() -> None:
         (MINIMAL, {"HASKOND_NOPE": "1"}, "HASKOND_NOPE: unknown variable"),
         (MINIMAL, {"HASKOND_MQTT_PARTICLES": "maybe"}, "mqtt.particles: 'maybe' is not true"),
         ("[robot]\n  id = \n", {}, "not valid TOML"),
+        # beyond any sense: they failed deep inside `run` (a 745 GiB particle array, a
+        # 20-digit deque length, a 70,000-character host for DNS, an OS timeout overflow)
+        (
+            MINIMAL + "[filter]\nparticles = 100000000000\n",
+            {},
+            "filter.particles: 100000000000 must be <= 1000000",
+        ),
+        (
+            MINIMAL + "[konsens]\nwindow = 99999999999999999999\n",
+            {},
+            "konsens.window: 99999999999999999999 must be <= 4096",
+        ),
+        (
+            MINIMAL + f'[konsens]\nenabled = true\naddress = "{"a" * 70_000}:7447"\n',
+            {},
+            "is not a host name or address",
+        ),
+        (
+            MINIMAL + '[konsens]\nenabled = true\naddress = "ho st:7447"\n',
+            {},
+            "konsens.address: 'ho st' is not a host",
+        ),
+        (
+            MINIMAL + "[konsens]\nconnect_timeout_s = 1e300\n",
+            {},
+            "konsens.connect_timeout_s: 1e+300 must be <= 2592000",
+        ),
+        (
+            MINIMAL + "[state]\nmax_age_s = 1e12\n",
+            {},
+            "state.max_age_s: 1000000000000.0 must be <= 2592000",
+        ),
     ],
 )
 def test_bad_input_names_the_key_and_the_allowed_values(

@@ -585,9 +585,23 @@ def test_view_map_from_mongo(mosquitto: Any, mongo_server: Any, mongo_db: str,  
         (["--map", "/nonexistent.json"], "/nonexistent.json: cannot read"),
         (["--tls-key", str(MAP)], "--tls-key needs --tls-cert"),
         (["--listen", "192.0.2.1:8080"], "cannot listen on 192.0.2.1:8080"),
+        (["--floorplan", "@deep"], "cannot read: maximum recursion depth"),
+        (["--aps", "@deep"], "cannot read: maximum recursion depth"),
+        (["--floorplan", "@huge"], "cannot read: Exceeds the limit"),
+        (["--floorplan", "@inf"], "'px_per_m' must be a finite number"),
     ],
 )
-def test_bad_flags_are_one_line_errors(args: list[str], message: str) -> None:
+def test_bad_flags_are_one_line_errors(args: list[str], message: str, tmp_path: Path) -> None:
+    hostile = {  # files an attacker or an unlucky export could hand the view
+        "@deep": "[" * 100_000,
+        "@huge": '{"image": "plan.png", "px_per_m": ' + "9" * 5000 + "}",
+        "@inf": '{"image": "plan.png", "px_per_m": 1e400}',
+    }
+    args = list(args)
+    for i, a in enumerate(args):
+        if a in hostile:
+            args[i] = str(tmp_path / "hostile.json")
+            Path(args[i]).write_text(hostile[a])
     import subprocess
     import sys
 

@@ -150,7 +150,7 @@ def add_replay_flags(r: argparse.ArgumentParser) -> None:
 def _read_json(path: str, what: str) -> Any:
     try:
         return json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as err:
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as err:
         raise ViewSetupError(f"{what} {path}: cannot read: {err}") from None
 
 
