@@ -221,7 +221,7 @@ class UpdateOptions:
     robot_weight: float = 0.5  # weight of a robot scan with a perfectly known pose
     robot_max_sigma_factor: float = 1.0  # sigma beyond this x spacing: weight 0
     robot_gate_db: float = 5.0  # a robot scan that fits its landmark worse is left out
-    robot_local_weight: float = 0.3  # share of a robot scan's weight in a landmark's own value
+    robot_local_weight: float = 0.0  # share of a robot scan's weight in a landmark's own value
     node_trust: float = 3.0  # a fixed node's landmark counts as this many in an AP's shift
     assign_max_factor: float = 0.5  # an exact scan farther than this x spacing is off the map
     min_shift_db: float = 1.0  # smaller AP shifts are noise: left alone
@@ -230,13 +230,20 @@ class UpdateOptions:
     shift_min_landmarks: int = 3  # evidence of an AP's shift needs this many landmarks
     node_alarm_db: float = 8.0  # ... unless fixed nodes see a change at least this large
     level_min_cells: int = 20  # (landmark, AP) values needed to shift the whole map
+    robot_level_min_db: float = 2.0  # a whole-map shift without a survey: at least this
+    level_agree: float = 0.75  # ... and this share of the landmarks must see its sign
+    robot_alarm_db: float = 9.0  # an AP's shift from robot scans alone: at least this
+    robot_shift_min_landmarks: int = 5  # ... seen at this many landmarks
+    shift_agree: float = 0.8  # ... with this share of them on the shift's side
     local_min_coverage: float = 0.5  # landmark values move only if this share is scanned
     max_local_move_db: float = 6.0  # one update moves one value at most this far (beyond shift)
     retire_min_expected: float = 5.0  # detections expected before an AP may be retired
     retire_ratio: float = 0.1  # retired when fewer than this share of them came
+    retire_min_rate: float = 0.5  # ... counted where the map hears the AP this often
     new_ap_min_weight: float = 5.0  # robot scans' weight that must hear a new AP
     new_ap_min_landmarks: int = 2  # ... at this many landmarks
     new_cell_min_weight: float = 1.0  # a landmark's own weight to give a new value
+    robot_new_cell_rate: float = 0.5  # robot detection rate for a known AP the survey missed
     offsets_db: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -250,7 +257,14 @@ class UpdateOptions:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise RadioMapError(f"{name} must be > 0, got {value}")
-        for name in ("robot_local_weight", "retire_ratio"):
+        for name in (
+            "robot_local_weight",
+            "retire_ratio",
+            "level_agree",
+            "shift_agree",
+            "robot_new_cell_rate",
+            "retire_min_rate",
+        ):
             value = getattr(self, name)
             if not 0 <= value <= 1:
                 raise RadioMapError(f"{name} must be within 0..1, got {value}")
@@ -325,6 +339,22 @@ def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
     v, w = values[order], weights[order]
     cum = np.cumsum(w)
     return float(v[int(np.searchsorted(cum, 0.5 * cum[-1]))])
+
+
+def _vote(
+    resid: np.ndarray, weight: np.ndarray, heard: np.ndarray, o: UpdateOptions
+) -> tuple[float, int, float]:
+    """One AP's shift from one kind of scan: the median of the residuals ``resid`` (L,) over
+    the landmarks where the map has a value (``heard``) and the scans heard it
+    (``weight`` > 0), one vote each, shrunk towards 0 by ``o.shift_prior_weight`` against the
+    total weight; with the number of those landmarks and the total weight."""
+    sel = heard & (weight > 0)
+    n = int(np.count_nonzero(sel))
+    if n == 0:
+        return 0.0, 0, 0.0
+    total = float(weight[sel].sum())
+    med = float(np.median(resid[sel])) * total / (total + o.shift_prior_weight)
+    return med, n, total
 
 
 def _choose_place(scans: list[PositionedScan], o: UpdateOptions) -> tuple[int | None, str | None]:
@@ -435,40 +465,62 @@ def update_map(
     changes: list[ApChange] = []
 
     # 1a. one level shift of the whole map (a device or building-wide change): the
-    # weighted median over every (landmark, AP) the scans heard where the map has a value
-    # votes per landmark in an AP's shift: a landmark a robot passed counts at most once,
-    # one with exact scans (a fixed node) node_trust times, so neither many scans at one
-    # place nor one node's local difference decides a whole column
-    trust_w = np.where(det_w[0] > 0, o.node_trust, np.minimum(det_w[1], 1.0))
+    # weighted median over every (landmark, AP) the scans heard where the map has a value.
+    # Without a survey (exact scans covering the map) it is the robots' word, and a walk
+    # that runs between the landmarks reads each AP a few dB off them: then only a shift
+    # of at least robot_level_min_db that most landmarks see on the same side counts
     both = heard0 & (w_any > 0)
+    surveyed = np.count_nonzero(scan_w[0] > 0) >= o.local_min_coverage * n_l
     level = 0.0
     if np.count_nonzero(both) >= o.level_min_cells:
         # plain weights: a fixed node is trusted for its APs (below), not for the building
-        med = _weighted_median((obs_mean - mean0)[both], w_any[both])
-        if abs(med) >= o.min_shift_db:
+        resid_all = obs_mean - mean0
+        med = _weighted_median(resid_all[both], w_any[both])
+        lm_med = np.array([np.median(resid_all[i, both[i]]) for i in range(n_l) if both[i].any()])
+        agree = float(np.mean(np.sign(lm_med) == np.sign(med)))
+        if abs(med) >= (o.min_shift_db if surveyed else o.robot_level_min_db) and (
+            surveyed or agree >= o.level_agree
+        ):
             level = float(np.clip(med, -o.max_shift_db, o.max_shift_db))
     mean0s = mean0 + level
-    # 1b. per-AP level shift beyond that: weighted median over landmarks of (observed - map)
+    # 1b. per-AP level shift beyond that. Exact scans (a survey, fixed nodes) decide when
+    # they saw the AP: the median of (observed - map) over their landmarks, from several
+    # landmarks, or from fewer when the change is an alarm (node_alarm_db). Robot scans
+    # alone are biased per AP (their places are estimates, between the landmarks): they
+    # shift an AP only when the fixed nodes that hear it agree (same side; the smaller of
+    # the two shifts), or, where no exact scan heard it, when the change is at least
+    # robot_alarm_db at robot_shift_min_landmarks landmarks with shift_agree of them on
+    # its side. Each landmark votes once, so many scans at one place do not decide
     shift = np.zeros(n_a)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_k = det_x / det_w  # (2, L, A): exact, robot
     for j in range(n_a0):
-        ls = np.flatnonzero(both[:, j])
-        if ls.size == 0:
-            continue
-        robot_ls = int(np.count_nonzero(det_w[1, ls, j] > 0))
-        exact_ls = int(np.count_nonzero(det_w[0, ls, j] > 0))
-        resid = obs_mean[ls, j] - mean0s[ls, j]
-        med = _weighted_median(resid, trust_w[ls, j])
-        total = float(det_w[0, ls, j].sum() + det_w[1, ls, j].sum())
-        med *= total / (total + o.shift_prior_weight)
-        # robot evidence must come from several landmarks; a fixed node alone is trusted
-        # for a change large enough to be an alarm (a local difference is smaller)
-        supported = robot_ls + exact_ls >= o.shift_min_landmarks or (
-            exact_ls > 0 and abs(med) >= o.node_alarm_db
+        e_med, e_n, e_tot = _vote(mean_k[0, :, j] - mean0s[:, j], det_w[0, :, j], heard0[:, j], o)
+        r_med, r_n, r_tot = _vote(mean_k[1, :, j] - mean0s[:, j], det_w[1, :, j], heard0[:, j], o)
+        r_res = (
+            mean_k[1, heard0[:, j] & (det_w[1, :, j] > 0), j]
+            - mean0s[heard0[:, j] & (det_w[1, :, j] > 0), j]
         )
-        if not supported or abs(med) < o.min_shift_db:
+        r_agree = float(np.mean(np.sign(r_res) == np.sign(r_med))) if r_n else 0.0
+        robot_ok = (
+            r_n >= o.robot_shift_min_landmarks
+            and r_agree >= o.shift_agree
+            and abs(r_med) >= o.min_shift_db
+        )
+        med = 0.0
+        if e_n:
+            if (e_n >= o.shift_min_landmarks and abs(e_med) >= o.min_shift_db) or abs(
+                e_med
+            ) >= o.node_alarm_db:
+                med = e_med
+            elif robot_ok and abs(e_med) >= o.min_shift_db and np.sign(e_med) == np.sign(r_med):
+                med = math.copysign(min(abs(e_med), abs(r_med)), e_med)
+        elif robot_ok and abs(r_med) >= o.robot_alarm_db:
+            med = r_med
+        if med == 0.0:
             continue
         shift[j] = float(np.clip(med, -o.max_shift_db - level, o.max_shift_db - level))
-        changes.append(ApChange(base.bssids[j], "shifted", shift[j] + level, total))
+        changes.append(ApChange(base.bssids[j], "shifted", shift[j] + level, e_tot + r_tot))
     shift[:n_a0] += level
     mean1 = mean0 + shift[None, :]
 
@@ -516,38 +568,61 @@ def update_map(
     any_ls = np.count_nonzero(w_any > 0, axis=0)
     admit = np.ones(n_a, dtype=bool)
     admit[n_a0:] = any_ls[n_a0:] >= o.new_ap_min_landmarks
+    # a robot's walk that covers the map gives new values their full weight (they have no
+    # prior to disagree with), whatever robot_local_weight gives the known ones
+    g_robot = 1.0 if cover[1] >= o.local_min_coverage else 0.0
+    new_scan_w = f_exact * scan_w[0] + g_robot * scan_w[1]  # (L,)
+    new_det_w = f_exact * det_w[0] + g_robot * det_w[1]  # (L, A)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        new_mean = (f_exact * det_x[0] + g_robot * det_x[1]) / new_det_w
+        new_var = np.maximum(
+            (f_exact * det_xx[0] + g_robot * det_xx[1]) / new_det_w - new_mean**2, 0.0
+        )
+        # the detection rate of a new value is its own evidence's, not diluted by the
+        # prior's silence (the AP may not have existed then)
+        new_rate = new_det_w / new_scan_w[:, None]
+    # where the survey did not hear a known AP, robot scans must hear it in most of theirs
+    # (one weak detection at an estimated place is no reason to contradict a survey)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        robot_rate_ok = np.ones((n_l, n_a), dtype=bool)
+        robot_rate_ok[:, :n_a0] = det_w[1, :, :n_a0] >= o.robot_new_cell_rate * scan_w[1][:, None]
     fresh = (
         ~heard0
         & admit[None, :]
         & (
             ((det_w[0] > 0) & (f_exact > 0))
-            | (robot_ok[None, :] & (f_robot > 0) & (local_det_w >= o.new_cell_min_weight))
+            | (
+                robot_ok[None, :]
+                & (g_robot > 0)
+                & (new_det_w >= o.new_cell_min_weight)
+                & robot_rate_ok
+            )
         )
     )
     with np.errstate(invalid="ignore", divide="ignore"):
         exact_mean = det_x[0] / det_w[0]
         exact_std = np.sqrt(np.maximum(det_xx[0] / det_w[0] - exact_mean**2, 0.0))
-        fresh_mean = np.where(robot_ok[None, :], local_mean, exact_mean)
-        fresh_std = np.where(robot_ok[None, :], np.sqrt(local_var), exact_std)
-        # the detection rate of a new value is its own evidence's, not diluted by the
-        # prior's silence (the AP may not have existed then)
-        fresh_rate = local_det_w / local_scan_w[:, None]
+        fresh_mean = np.where(robot_ok[None, :], new_mean, exact_mean)
+        fresh_std = np.where(robot_ok[None, :], np.sqrt(new_var), exact_std)
+    fresh_rate = new_rate
     mean2 = np.where(fresh, fresh_mean, mean2)
     std2 = np.where(fresh, fresh_std, std2)
     c1 = np.where(fresh, fresh_rate * n1[:, None], c1)
 
-    # 3. retirement: APs the scans should have heard and did not
+    # 3. retirement: APs the scans should have heard and did not, counted only where the
+    # map hears them reliably (detection rate at least retire_min_rate): a weak AP heard
+    # in a few scans of a survey is missed by another receiver without having gone
     keep = np.ones(n_a, dtype=bool)
     all_scan_w = scan_w[0] + scan_w[1]
     for j in range(n_a0):
         per_lm = all_scan_w * rate0[:, j]
-        expected = float(per_lm.sum())
-        got = float(w_any[:, j].sum())
+        strong = (rate0[:, j] >= o.retire_min_rate) & (per_lm >= 0.5)
+        expected = float(per_lm[strong].sum())
+        got = float(w_any[strong, j].sum())
         # silence at one place is a local change (the decay below handles it), not a retirement
-        spread = int(np.count_nonzero(per_lm >= 0.5))
         if (
             expected >= o.retire_min_expected
-            and spread >= o.shift_min_landmarks
+            and int(np.count_nonzero(strong)) >= o.shift_min_landmarks
             and got < o.retire_ratio * expected
         ):
             keep[j] = False
