@@ -35,6 +35,7 @@ Seeds of filters and odometry noise derive from ``(seed, floor, month, stream)``
 ``numpy.random.SeedSequence``, so every policy sees the same odometry noise.
 
     python bench/map_aging.py [--seeds 0 1 2] [--months 2 .. 15] [--floors 3 5] [--json]
+        [--parts policies control offset]
 """
 
 from __future__ import annotations
@@ -68,6 +69,7 @@ POSITION_TOL_M = 0.01
 TARGET_SELF_RATIO = 1.15  # issue 14 §5: self <= 1.15 x fresh
 RECOVERY_MONTH = 13  # ... and back within it by month 13 after the month-11 change
 POLICIES = ("stale", "fresh", "self", "self_no_nodes")
+PARTS = ("policies", "control", "offset")
 ROBOT = "robot-1"
 MAP_ID = "uji-lib"
 _STREAM_FILTER, _STREAM_ODOM = 1, 2
@@ -438,6 +440,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         metavar="KEY=VALUE",
         help="haskond.mapupdate.UpdateOptions field for every update (repeatable)",
     )
+    ap.add_argument(
+        "--parts",
+        nargs="+",
+        choices=PARTS,
+        default=list(PARTS),
+        help="what to run: the policies, the no-runaway control, offset8db (default: all)",
+    )
     ap.add_argument("--no-control", action="store_true", help="skip the no-runaway control")
     ap.add_argument("--no-offset", action="store_true", help="skip offset8db")
     ap.add_argument("--max-steps", type=int, default=None, help="first N steps of each walk")
@@ -458,9 +467,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         args.particles,
         opts,
         offset_opts,
-        args.policies,
-        not args.no_control,
-        not args.no_offset,
+        args.policies if "policies" in args.parts else [],
+        "control" in args.parts and not args.no_control,
+        "offset" in args.parts and not args.no_offset,
         args.max_steps,
         args.data_dir,
     )

@@ -230,7 +230,7 @@ class UpdateOptions:
     shift_min_landmarks: int = 3  # evidence of an AP's shift needs this many landmarks
     node_alarm_db: float = 8.0  # ... unless fixed nodes see a change at least this large
     level_min_cells: int = 20  # (landmark, AP) values needed to shift the whole map
-    robot_level_min_db: float = 2.0  # a whole-map shift without a survey: at least this
+    robot_level_min_db: float = 3.0  # a whole-map shift without a survey: at least this
     level_agree: float = 0.75  # ... and this share of the landmarks must see its sign
     robot_alarm_db: float = 9.0  # an AP's shift from robot scans alone: at least this
     robot_shift_min_landmarks: int = 5  # ... seen at this many landmarks
@@ -243,7 +243,7 @@ class UpdateOptions:
     new_ap_min_weight: float = 5.0  # robot scans' weight that must hear a new AP
     new_ap_min_landmarks: int = 2  # ... at this many landmarks
     new_cell_min_weight: float = 1.0  # a landmark's own weight to give a new value
-    robot_new_cell_rate: float = 0.5  # robot detection rate for a known AP the survey missed
+    robot_new_cell_rate: float = 1.0  # robot detection rate for a known AP the survey missed
     offsets_db: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
