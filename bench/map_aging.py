@@ -28,8 +28,10 @@ the APs were replaced) never renewed (``stale02``) and updated from the robot's 
 ``offset8db``: months ``--months``, each month's fresh map, the walk with +8 dB added to
 every detected value (clipped at 0 dBm): ``no_offset`` (the walk as recorded),
 ``without_estimate`` (``--filter-opt`` options) and ``with_estimate`` (plus every
-``--offset-opt KEY=VALUE``: the filter's receiver-offset estimate; ``null`` with a reason
-while no such option is given).
+``--offset-opt KEY=VALUE``, by default ``rss_offset=estimate``: the filter's receiver-offset
+estimate; ``null`` with a reason for ``--offset-opt none``). With an offset option, the
+``stale`` policy is also run with it: ``stale_calibrated`` (month 01's map, device
+calibration on; issue 14's target: <= 1.5 x ``fresh``).
 
 Seeds of filters and odometry noise derive from ``(seed, floor, month, stream)`` with
 ``numpy.random.SeedSequence``, so every policy sees the same odometry noise.
@@ -70,6 +72,7 @@ TARGET_SELF_RATIO = 1.15  # issue 14 §5: self <= 1.15 x fresh
 RECOVERY_MONTH = 13  # ... and back within it by month 13 after the month-11 change
 POLICIES = ("stale", "fresh", "self", "self_no_nodes")
 PARTS = ("policies", "control", "offset")
+DEFAULT_OFFSET_OPT = "rss_offset=estimate"  # the filter's receiver-offset estimate (issue 14 §3)
 ROBOT = "robot-1"
 MAP_ID = "uji-lib"
 _STREAM_FILTER, _STREAM_ODOM = 1, 2
@@ -256,6 +259,10 @@ def run(
                 key = (seed, floor, m)
                 if "stale" in policies:
                     add("stale", floor, m, run_walk(stale, walks[m], n_particles, key, opts)[0])
+                    if offset_opts:  # month 01's map with the receiver-offset estimate
+                        calibrated = {**opts, **offset_opts}
+                        e = run_walk(stale, walks[m], n_particles, key, calibrated)[0]
+                        add("stale_calibrated", floor, m, e)
                 if "fresh" in policies or with_offset:
                     add("fresh", floor, m, run_walk(fresh[m], walks[m], n_particles, key, opts)[0])
                 for p in self_maps:
@@ -327,6 +334,8 @@ def run(
     groups = [(f"floor{f}", [f]) for f in floors] + [("both", list(floors))]
     for name, fl in groups:
         block: dict[str, Any] = {p: policy_block(p, fl) for p in policies}
+        if "stale_calibrated" in errs:
+            block["stale_calibrated"] = policy_block("stale_calibrated", fl)
         if with_control:
             block["control"] = {
                 "stale02": policy_block("control_stale02", fl),
@@ -336,10 +345,7 @@ def run(
         result[name] = block
     if with_offset:
         both = list(floors)
-        no_reason = (
-            "the filter has no receiver-offset estimate yet (issue 14 §3): "
-            "pass its option with --offset-opt"
-        )
+        no_reason = "run with --offset-opt none: no receiver-offset estimate (issue 14 §3)"
         result["offset8db"] = {
             "no_offset": _strip(policy_block("fresh", both)),
             "without_estimate": _strip(policy_block("offset_without", both)),
@@ -374,6 +380,9 @@ def _targets(block: Mapping[str, Any]) -> dict[str, Any]:
     """Issue 14 §5's targets on one group's figures (None where a policy did not run)."""
     fresh, own = block.get("fresh"), block.get("self")
     out: dict[str, Any] = {"self_over_fresh": None, "recovered_by_month_13": None}
+    cal = block.get("stale_calibrated")
+    if fresh and cal and fresh["mean_m"]:
+        out["stale_calibrated_over_fresh"] = cal["mean_m"] / fresh["mean_m"]
     if fresh and own and fresh["mean_m"] and own["mean_m"] is not None:
         out["self_over_fresh"] = own["mean_m"] / fresh["mean_m"]
         f_m = {r["month"]: r["mean_m"] for r in fresh["per_month"]}
@@ -431,7 +440,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="extra filter option of offset8db's with_estimate (repeatable)",
+        help="extra filter option of offset8db's with_estimate and of stale_calibrated "
+        f"(repeatable; default {DEFAULT_OFFSET_OPT}; 'none' for no estimate)",
     )
     ap.add_argument(
         "--update-opt",
@@ -456,7 +466,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         ap.error("--months must lie within 2..15")
     try:
         opts = parse_filter_opts(args.filter_opt)
-        offset_opts = parse_filter_opts(args.offset_opt)
+        offset_opts = (
+            {}
+            if args.offset_opt == ["none"]
+            else parse_filter_opts(args.offset_opt or [DEFAULT_OFFSET_OPT])
+        )
         UPDATE_OPTS.update(parse_filter_opts(args.update_opt))
     except ValueError as err:
         ap.error(str(err))

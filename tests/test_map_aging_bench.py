@@ -27,7 +27,8 @@ def test_tiny_run_gives_every_block() -> None:
             assert block["mean_m"] > 0 and block["p95_m"] > 0
             assert [m["month"] for m in block["per_month"]] == [2, 3]
         assert set(r[group]["control"]) == {"stale02", "self02"}
-    assert r["offset8db"]["with_estimate"] is None
-    assert "receiver-offset" in r["offset8db"]["with_estimate_reason"]
+        assert r[group]["stale_calibrated"]["mean_m"] > 0  # the default offset option
+    assert r["params"]["offset_opts"] == {"rss_offset": "estimate"}
+    assert r["offset8db"]["with_estimate"]["mean_m"] > 0
     assert r["offset8db"]["without_estimate"]["mean_m"] > 0
     assert {u["month"] for u in r["updates"]["self"]} == {2, 3}
