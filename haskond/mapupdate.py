@@ -15,22 +15,32 @@ Three kinds of scan, told apart by their position:
 * anything without ``pos`` is not map data (counted, skipped).
 
 Why the update cannot run away with its own errors (a naive blend of a robot's scans at its
-own estimates made a map that agreed with itself and was wrong):
+own estimates made a map that agreed with itself and was wrong; on the UJI walks, which run
+between the survey's landmarks, every AP also reads a few dB off its nearest landmark,
+consistently, so a robot's residuals are biased per AP however many there are):
 
 * the base map is a **prior** per landmark with an effective sample count capped at
   ``prior_scans_cap``, so new data moves it, but a few scans cannot overwrite it;
-* **level following is per AP and robust**: the shift of an AP is the weighted *median*,
-  across the landmarks whose scans heard it, of (observed - map) — one wrong pose cannot move
-  a landmark, only a change seen at many landmarks (or by a fixed node, which is trusted
-  ``node_trust`` times more) moves the AP's whole column; it is capped at ``max_shift_db``;
-* robot scans move a landmark's own value only with ``robot_local_weight`` of their weight,
-  and no update moves one value by more than ``max_local_move_db`` beyond the AP's shift;
-* an AP is **retired** when the scans that should have heard it (the sum of their weights
-  times the map's detection rate there) expected at least ``retire_min_expected``
-  detections and got fewer than ``retire_ratio`` of them; otherwise the detection rate of
-  each landmark decays with the scans that did not hear it;
+* a **whole-map level shift** from robot scans alone (no survey covering the map) needs at
+  least ``robot_level_min_db`` and ``level_agree`` of the landmarks on its side;
+* **per-AP shifts** are decided by exact scans (a survey, fixed nodes) where they heard the
+  AP: the median of (observed - map) over their landmarks, one vote each. Robot scans
+  alone shift an AP only when the fixed nodes that hear it agree (same side; the smaller
+  shift is applied), or, where no exact scan heard it, for a change of at least
+  ``robot_alarm_db`` seen at ``robot_shift_min_landmarks`` landmarks with ``shift_agree``
+  of them on its side; shifts are capped at ``max_shift_db``;
+* robot scans move a landmark's known values only with ``robot_local_weight`` of their
+  weight (default 0: never), and no update moves one value by more than
+  ``max_local_move_db`` beyond the AP's shift;
+* an AP is **retired** when the scans that should have heard it, counted where the map
+  hears it reliably (rate >= ``retire_min_rate``), expected at least
+  ``retire_min_expected`` detections and got fewer than ``retire_ratio`` of them (a weak AP
+  another receiver misses is not gone); otherwise the detection rate of each landmark
+  decays with the exact scans that did not hear it;
 * a **new AP** enters from exact scans, or from robot scans when their weights sum to at
-  least ``new_ap_min_weight`` over at least ``new_ap_min_landmarks`` landmarks.
+  least ``new_ap_min_weight`` over at least ``new_ap_min_landmarks`` landmarks, with a walk
+  covering the map; a known AP gets a robot-only value where the survey did not hear it
+  only if the robot heard it in ``robot_new_cell_rate`` of its scans there.
 
 Receiver offset hook (issue 14 §3): ``offsets_db`` maps a node id to the dB its receiver
 reads above the map's (the filter's ``rss_offset_db`` estimate); it is subtracted from that
@@ -222,7 +232,6 @@ class UpdateOptions:
     robot_max_sigma_factor: float = 1.0  # sigma beyond this x spacing: weight 0
     robot_gate_db: float = 5.0  # a robot scan that fits its landmark worse is left out
     robot_local_weight: float = 0.0  # share of a robot scan's weight in a landmark's own value
-    node_trust: float = 3.0  # a fixed node's landmark counts as this many in an AP's shift
     assign_max_factor: float = 0.5  # an exact scan farther than this x spacing is off the map
     min_shift_db: float = 1.0  # smaller AP shifts are noise: left alone
     max_shift_db: float = 15.0  # an AP's shift per update, at most
