@@ -27,6 +27,14 @@ at least ``min_scans`` scans were seen and the posterior's standard deviation is
 ``max_std_db``; it is engaged when ``|mode| >= engage_db`` and released when ``|mode| <
 release_db`` (hysteresis), so a receiver that matches the map keeps the exact readings.
 
+The defaults keep an offset that is not well determined out (UJI month 02, where the walk
+reads like its survey): the pose-free estimate is applied only after ``min_free_scans`` =
+3.5 scans of evidence (12 scans at one place count about 3.1: a static point never applies
+its biased few-scan estimate), the prior ``N(0, 4^2)`` shrinks it toward 0, the evidence is
+forgotten slowly (``forget`` 0.995: a walk's local few-dB mismatches average out instead of
+being tracked), and it engages from 3.5 dB (released under 2.5). Measured in
+``docs/benchmarks.md`` (device calibration).
+
 Every buffer is allocated at construction; :meth:`observe` allocates only numpy's small
 constant-size temporaries.
 """
