@@ -27,6 +27,14 @@ at least ``min_scans`` scans were seen and the posterior's standard deviation is
 ``max_std_db``; it is engaged when ``|mode| >= engage_db`` and released when ``|mode| <
 release_db`` (hysteresis), so a receiver that matches the map keeps the exact readings.
 
+The defaults keep an offset that is not well determined out (UJI month 02, where the walk
+reads like its survey): the pose-free estimate is applied only after ``min_free_scans`` =
+3.5 scans of evidence (12 scans at one place count about 3.1: a static point never applies
+its biased few-scan estimate), the prior ``N(0, 4^2)`` shrinks it toward 0, the evidence is
+forgotten slowly (``forget`` 0.995: a walk's local few-dB mismatches average out instead of
+being tracked), and it engages from 3.5 dB (released under 2.5). Measured in
+``docs/benchmarks.md`` (device calibration).
+
 Every buffer is allocated at construction; :meth:`observe` allocates only numpy's small
 constant-size temporaries.
 """
@@ -65,19 +73,19 @@ class RssOffsetEstimator:
         min_db: float = -20.0,
         max_db: float = 20.0,
         step_db: float = 1.0,
-        forget: float = 0.97,
+        forget: float = 0.995,
         top: int = 8,
         valid_min_dbm: float = -85.0,
         nu: float = 4.0,
         k_eff: float = 6.0,
         min_aps: int = 3,
-        prior_sigma_db: float = 10.0,
+        prior_sigma_db: float = 4.0,
         min_scans: int = 4,
         max_std_db: float = 1.5,
-        engage_db: float = 2.0,
-        release_db: float = 1.0,
+        engage_db: float = 3.5,
+        release_db: float = 2.5,
         free_engage_db: float = 4.0,
-        min_free_scans: float = 2.0,
+        min_free_scans: float = 3.5,
         max_free_std_db: float = 2.5,
         max_gap_nats: float = 2.0,
         settled_stride: int = 8,
