@@ -8,8 +8,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, BinaryIO
 
 from haskond.cli_args import Subparsers, positive_int, unix_time_arg
+
+if TYPE_CHECKING:
+    from haskond.mapreport import ChangeReadStats, DriftChange
 
 
 def add_parser(sub: Subparsers) -> None:
@@ -63,7 +68,8 @@ def add_parser(sub: Subparsers) -> None:
         "report",
         help="quality report of a radio map (optionally a PNG)",
         description="Landmarks, APs, samples and APs heard per landmark, cells without "
-        "data, APs heard at only one landmark; --png draws the landmarks and one AP's RSS "
+        "data, APs heard at only one landmark; --changes adds the fixed nodes' drift alarms "
+        "per AP (docs/map-maintenance.md); --png draws the landmarks and one AP's RSS "
         "(needs matplotlib: pip install 'rfkon[plot]').",
     )
     r.add_argument("map", metavar="MAP", help="radio map JSON file")
@@ -75,6 +81,12 @@ def add_parser(sub: Subparsers) -> None:
         "--json",
         action="store_true",
         help="print the report as one JSON object (default: readable text)",
+    )
+    r.add_argument(
+        "--changes",
+        metavar="FILE",
+        help="add a drift section from the fixed nodes' alarms: the output of "
+        "'konsens aps changes --json' ('-' = stdin; default: no drift section)",
     )
     r.set_defaults(func=_cmd_map_report)
     u = msub.add_parser(
@@ -262,6 +274,30 @@ def _cmd_map_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bounded_lines(f: BinaryIO, limit: int) -> Iterator[bytes]:
+    """The lines of ``f``, a line longer than ``limit`` bytes (newline included) cut to
+    ``limit + 1`` bytes and the rest of it dropped unread into memory: one overlong line
+    costs at most ``limit + 1`` bytes, and the parser refuses it by its length."""
+    while line := f.readline(limit + 1):
+        if len(line) > limit and not line.endswith(b"\n"):
+            while (rest := f.readline(limit + 1)) and not rest.endswith(b"\n"):
+                pass
+        yield line
+
+
+def _read_changes(name: str) -> tuple[list[DriftChange], ChangeReadStats]:
+    """The changes in file ``name`` ('-': stdin) and what was skipped. Raises OSError."""
+    from haskond.mapreport import MAX_CHANGE_LINE_BYTES, ChangeReadStats, read_changes
+
+    stats = ChangeReadStats()
+    if name == "-":
+        lines = _bounded_lines(sys.stdin.buffer, MAX_CHANGE_LINE_BYTES)
+        return read_changes(lines, stats, where="<stdin> line"), stats
+    with open(name, "rb") as f:
+        lines = _bounded_lines(f, MAX_CHANGE_LINE_BYTES)
+        return read_changes(lines, stats, where=f"{name} line"), stats
+
+
 def _cmd_map_report(args: argparse.Namespace) -> int:
     import json
 
@@ -271,11 +307,18 @@ def _cmd_map_report(args: argparse.Namespace) -> int:
 
     try:
         radio_map = RadioMap.load(args.map)
-        report = report_map(radio_map)
+        changes, stats = (None, None) if args.changes is None else _read_changes(args.changes)
+        report = report_map(radio_map, changes, stats)
         ap = report.choose_ap(args.ap)
-    except RadioMapError as err:
+    except (RadioMapError, OSError) as err:
         print(f"haskond map report: error: {err}", file=sys.stderr)
         return 1
+    if stats is not None:
+        for why in stats.errors:
+            print(f"haskond map report: skipped {why}", file=sys.stderr)
+        if stats.skipped > len(stats.errors):
+            more = stats.skipped - len(stats.errors)
+            print(f"haskond map report: skipped {more} more lines", file=sys.stderr)
     print(json.dumps(report.to_dict()) if args.json else report.text())
     if args.png is None:
         return 0
