@@ -277,19 +277,22 @@ class DriftSection:
 
     def lines_of_text(self, n_landmarks: int, max_listed: int) -> list[str]:
         """The section as lines of text (lists cut after ``max_listed`` entries)."""
+        n_map, n_unknown = len(self.map_aps), len(self.unknown_aps)
         out = [
-            f"drift alarms: {self.n_changes} changes of {len(self.map_aps)} map APs and "
-            f"{len(self.unknown_aps)} APs not in the map"
+            f"drift alarms: {self.n_changes} changes of {n_map} map AP{_s(n_map)} and "
+            f"{n_unknown} AP{_s(n_unknown)} not in the map"
             + (f"; {self.skipped} of {self.lines} lines skipped" if self.skipped else "")
         ]
-        for title, aps in (("map AP", self.map_aps), ("AP not in the map", self.unknown_aps)):
+        groups = (("map AP", "map APs", self.map_aps), ("AP", "APs", self.unknown_aps))
+        for one, many, aps in groups:
+            where = "" if aps is self.map_aps else " not in the map"
             for a in aps[:max_listed]:
                 heard = f" (heard at {a.landmarks} of {n_landmarks} landmarks)"
                 heard = "" if a.landmarks is None else heard
                 events = _listing([c.text() for c in a.changes], max_listed)
-                out.append(f"  {title} {a.mac}{heard}: {events}")
+                out.append(f"  {one}{where} {a.mac}{heard}: {events}")
             if len(aps) > max_listed:
-                out.append(f"  and {len(aps) - max_listed} more {title}s")
+                out.append(f"  and {len(aps) - max_listed} more {many}{where}")
         return out
 
 
@@ -453,6 +456,11 @@ def _spread_text(values: tuple[int, ...]) -> str:
     s = _spread(values)
     assert s is not None
     return f"min {s['min']:g}, median {s['median']:g}, max {s['max']:g}"
+
+
+def _s(n: int) -> str:
+    """The plural ending for ``n`` things."""
+    return "" if n == 1 else "s"
 
 
 def _listing(items: list[str], max_listed: int) -> str:

@@ -129,7 +129,7 @@ def test_report_lists_changes_per_map_ap_and_unknown_ap(tmp_path: Path, run_hask
     assert text.returncode == 0, text.stderr
     lines = text.stdout.splitlines()
     assert (
-        f"drift alarms: {len(GOOD)} changes of 2 map APs and 1 APs not in the map; "
+        f"drift alarms: {len(GOOD)} changes of 2 map APs and 1 AP not in the map; "
         f"{n_bad} of {2 * len(GOOD) + n_bad} lines skipped"
     ) in lines
     assert (
@@ -225,3 +225,20 @@ def test_konsens_aps_changes_piped_into_map_report(
         (UNKNOWN, None, "appeared", "node-a", day2),
     }
     assert drift["map_aps"][0]["changes"][0]["shift_db"] == pytest.approx(-10.0, abs=1.0)
+
+
+def test_long_lists_are_cut_and_counted() -> None:
+    from haskond.mapreport import report_map
+    from haskond.radiomap import RadioMap
+
+    docs = [change(AP1, "vanished", -60.0, None, node=f"n{k}") for k in range(3)]
+    docs += [change(AP2, "vanished", -60.0, None), change(UNKNOWN, "appeared", None, -70.0)]
+    changes = read_changes(json.dumps(d) for d in docs)
+    text = report_map(RadioMap.load(MAP), changes).text(max_listed=1).splitlines()
+    assert text[-4:] == [
+        "drift alarms: 5 changes of 2 map APs and 1 AP not in the map",
+        f"  map AP {AP1} (heard at 81 of 81 landmarks): vanished at n0 2023-11-14T22:13:20Z"
+        " and 2 more",
+        "  and 1 more map APs",
+        f"  AP not in the map {UNKNOWN}: appeared at node-a 2023-11-14T22:13:20Z",
+    ]
