@@ -63,6 +63,7 @@ HOSTILE: list[tuple[bytes, str]] = [
     (b'{"t": Infinity}', "'t' must be a finite"),
     (json.dumps(change(AP3, "appeared", None, -60.0, node="\ud800")).encode(), "lone surrogate"),
     (b'{"node": "\xff\xfe"}', "not UTF-8"),
+    (b'{"node": "a\x00b"}', "not JSON"),  # a raw NUL inside a string
     (json.dumps(change(AP3, "appeared", None, -60.0, node="a\x1b[2Jb")).encode(), "control"),
     (json.dumps(change("not-a-mac", "appeared", None, -60.0)).encode(), "'mac' must be a MAC"),
     (json.dumps(change(AP3, "exploded", None, -60.0)).encode(), "'change' must be one of"),
