@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from haskond.errors import HaskondError, RadioMapError
+from haskond.konsenswire import NODE_ID
 from haskond.radiomap import RSS_MAX_DBM, RSS_MIN_DBM, RadioMap, is_bssid, normalize_bssid
 
 
@@ -113,6 +114,15 @@ def _number(value: Any, what: str) -> float:
     return float(value)
 
 
+def _is_utf8(text: str) -> bool:
+    """Whether ``text`` can be written out (no lone surrogate from a ``\\u`` escape)."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def scan_from_message(
     doc: Mapping[str, Any], stats: ReadStats | None = None
 ) -> PositionedScan | None:
@@ -134,16 +144,16 @@ def scan_from_message(
     if not isinstance(pos, Mapping):
         raise ScanFormatError("pos must be an object")
     node = doc.get("node")
-    if not isinstance(node, str) or not node:
-        raise ScanFormatError("node must be a non-empty string")
+    if not isinstance(node, str) or not NODE_ID.fullmatch(node):
+        raise ScanFormatError("node must be a KONSENS node id ([A-Za-z0-9][A-Za-z0-9._:@-]*)")
     t_s = _number(doc.get("t"), "t")
     x_m, y_m = _number(pos.get("x"), "pos.x"), _number(pos.get("y"), "pos.y")
     floor = pos.get("floor")
     if isinstance(floor, bool) or not isinstance(floor, int):
         raise ScanFormatError(f"pos.floor must be an integer, got {floor!r}")
     map_id = pos.get("map")
-    if not isinstance(map_id, str):
-        raise ScanFormatError(f"pos.map must be a string, got {map_id!r}")
+    if not isinstance(map_id, str) or not _is_utf8(map_id):
+        raise ScanFormatError(f"pos.map must be a string of UTF-8 text, got {map_id!r}")
     cov: tuple[float, float, float] | None = None
     if pos.get("cov") is not None:
         raw = pos["cov"]

@@ -35,6 +35,7 @@ from haskond.konsenswire import (
     ERROR_CODES,
     MAX_LINE_BYTES,
     MAX_READINGS,
+    NODE_ID,
     PROTOCOL_VERSION,
     RESEND_LATER,
     RSS_MAX_DBM,
@@ -86,7 +87,6 @@ MAX_COV_M2: Final = 1e12  # pos.cov entries: (1e6 m)², the coordinates' own bou
 TECHS: Final = ("wifi", "bt")
 
 _MAC = re.compile(r"[0-9a-f]{2}(?::[0-9a-f]{2}){5}")
-_NODE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:@-]*")
 _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 _SURROGATE = re.compile(r"[\ud800-\udfff]")
 _MESSAGE_KEYS = frozenset({"v", "msg_id", "node", "tech", "t", "pos", "readings", "token"})
@@ -147,7 +147,7 @@ def _check_msg_id(v: object) -> str:
 
 def _check_node(v: object, msg_id: str) -> str:
     s = _text(v, "node", MAX_NODE_CHARS, msg_id)
-    if not _NODE.fullmatch(s):
+    if not NODE_ID.fullmatch(s):
         raise _invalid("node must match [A-Za-z0-9][A-Za-z0-9._:@-]*", msg_id)
     return s
 

@@ -275,6 +275,24 @@ def test_line_reader_counts_bad_lines_and_keeps_going() -> None:
     assert any("line 4" in e and "covariance" in e for e in stats.errors)
 
 
+@pytest.mark.parametrize(
+    ("line", "reason"),
+    [
+        ("[" * 100_000 + "]" * 100_000, "not JSON"),  # nested far beyond the decoder's stack
+        ('{"v": 1, "t": ' + "9" * 5000 + "}", "not JSON"),  # an int over 4300 digits
+        (json.dumps(message()).replace('"x": 1.0', '"x": 1e400'), "finite"),
+        (json.dumps(message()).replace('"node": "robot-1"', '"node": "\\udc80"'), "node"),
+        (json.dumps(message()).replace('"map": "lab"', '"map": "\\ud800"'), "pos.map"),
+    ],
+)
+def test_a_hostile_line_is_one_counted_skip(line: str, reason: str) -> None:
+    stats = ReadStats()
+    scans = read_lines([line, json.dumps(message(msg_id="ok"))], stats)
+    assert len(scans) == 1 and stats.malformed == 1
+    assert len(stats.errors) == 1 and "line 1" in stats.errors[0]
+    assert reason in stats.errors[0]
+
+
 def write_lines(path: Path, docs: Sequence[dict[str, Any]]) -> Path:
     path.write_text("".join(json.dumps(d) + "\n" for d in docs), encoding="utf-8")
     return path
