@@ -83,6 +83,7 @@ class KonsensStats:
     lines: int = 0  # non-blank lines read
     stored: int = 0  # documents inserted
     duplicates: int = 0  # acknowledged ok, already stored
+    abandoned: int = 0  # not written: their connection ended before the batch (resent)
     batches: int = 0  # insert_many calls that returned
     clock_skew: int = 0  # stored with clock_skew_s: the node's clock was ahead of ours
     clock_unset: int = 0  # stored with clock_unset: the node's clock was never set
@@ -120,6 +121,9 @@ class _Job:
     tech: str
     cost: int  # estimated bytes held until the job is answered (store.pending_bytes)
     future: asyncio.Future[Ack]
+
+
+_GONE = Ack(None, False, "gone", "the connection ended before the ack")  # never sent
 
 
 class _Batcher:
@@ -182,10 +186,12 @@ class _Batcher:
         return fut
 
     def _answer(self, job: _Job, ack: Ack) -> None:
-        """Resolve ``job`` with ``ack`` (once) and release its bytes."""
+        """Resolve ``job`` with ``ack`` (once) and release its bytes, also when its future
+        was cancelled (its connection ended before the ack: nobody will read it)."""
+        self.pending_bytes -= job.cost
+        job.cost = 0
         if job.future.done():
             return
-        self.pending_bytes -= job.cost
         if not ack.ok:
             self._stats.count_error(ack.error or "")
         job.future.set_result(ack)
@@ -197,9 +203,16 @@ class _Batcher:
                 self._wake.clear()
                 await self._wake.wait()
                 continue
-            batch = [
-                self._pending.popleft() for _ in range(min(len(self._pending), self._cfg.batch_max))
-            ]
+            batch = []
+            while self._pending and len(batch) < self._cfg.batch_max:
+                job = self._pending.popleft()
+                if job.future.cancelled():  # its connection is gone before the ack: the
+                    self._stats.abandoned += 1  # node resends it, nothing to write for it
+                    self._answer(job, _GONE)
+                else:
+                    batch.append(job)
+            if not batch:
+                continue
             if not self._db_up.is_set():
                 self._fail(batch, "db_unavailable", "MongoDB is unreachable")
                 continue

@@ -12,6 +12,7 @@ import asyncio
 import json
 import os
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -475,6 +476,45 @@ def test_pending_work_is_bounded_in_bytes(mongo_server: MongoServer, mongo_db: s
         wait_for(lambda: k.server is not None and k.server.pending_bytes == 0,
                  what="the pending bytes to be released")  # fmt: skip
         assert c.exchange(wifi_doc("b1", n=30)) == {"ack": "b1", "ok": True}
+
+
+class GatedStore(Store):
+    """The real :class:`Store`, whose inserts wait until ``gate`` is set (a slow MongoDB:
+    the batch is in flight while a test does something to its connections)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.gate = threading.Event()
+        self.waiting = threading.Event()
+
+    def insert(self, tech: str, docs: Any) -> Any:
+        self.waiting.set()
+        self.gate.wait(WAIT_S)
+        return super().insert(tech, docs)
+
+
+def test_a_connection_reset_before_its_acks_releases_its_pending_bytes(
+    mongo_server: MongoServer, mongo_db: str
+) -> None:
+    lines = [as_line(wifi_doc(f"r{i}", node="rst", n=30)) for i in range(8)]
+    cost = sum(pending_bytes(decode_line(x), len(x)) for x in lines)
+    # room for one client's 8 lines and a little: bytes leaked by a reset one lock it up
+    cfg = konsens_config(mongo_server, mongo_db, max_pending_bytes=cost + cost // 2, writers=1)
+    store = GatedStore(cfg.mongo, cfg.db, timeout_s=cfg.db_timeout_s)
+    with KonsensInThread(cfg, store=store) as k:
+        assert k.server is not None
+        s = socket.create_connection(("127.0.0.1", k.port), WAIT_S)
+        s.sendall(b"".join(lines))
+        wait_for(lambda: k.stats.lines == 8 and store.waiting.is_set(), what="a batch in flight")
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        s.close()  # RST: the acks in flight have no reader any more
+        wait_for(lambda: k.stats.active == 0, what="the reset connection to end")
+        store.gate.set()
+        wait_for(lambda: k.server is not None and k.server.pending_bytes == 0,
+                 what="the reset connection's pending bytes to be released")  # fmt: skip
+        c = LineClient(k.port)
+        c.send(b"".join(as_line(wifi_doc(f"g{i}", node="good", n=30)) for i in range(8)))
+        assert all(a is not None and a["ok"] for a in c.acks(8))  # not "busy"
 
 
 def test_writes_are_journaled_by_default(mongo_server: MongoServer, mongo_db: str) -> None:
