@@ -47,6 +47,9 @@ class KonsensConfig:
     idle_timeout_s: float = 900.0  # no non-blank line for this long: closed
     flood_window: int = 64  # of the last this many replies ...
     flood_errors: int = 32  # ... this many errors cut the connection off
+    holdoff_s: float = 0.0  # > 0: an address cut off for abuse is refused at accept this
+    holdoff_max_s: float = 60.0  # long, doubling per repeat up to this (0: off; see toml)
+    holdoff_peers: int = 4096  # addresses held off or remembered at most (oldest forgotten)
     max_pending: int = 20_000  # messages waiting for MongoDB; beyond: "busy"
     max_pending_bytes: int = 64 * 2**20  # their estimated memory; beyond: "busy"
     max_inflight_per_connection: int = 64  # unanswered lines read ahead (sensdug window)
@@ -64,7 +67,7 @@ class KonsensConfig:
         for name in (
             "max_line_bytes", "max_connections", "flood_window", "flood_errors",
             "max_pending", "max_inflight_per_connection", "batch_max", "writers",
-            "max_handshakes", "max_pending_bytes",
+            "max_handshakes", "max_pending_bytes", "holdoff_peers",
         ):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ConfigError(f"konsens.{name}: must be >= 1, not {getattr(self, name)!r}")
@@ -78,6 +81,13 @@ class KonsensConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"konsens.{name}: must be > 0 seconds, not {v!r}")
+        if not (math.isfinite(self.holdoff_s) and self.holdoff_s >= 0):
+            raise ConfigError(f"konsens.holdoff_s: must be >= 0 seconds, not {self.holdoff_s!r}")
+        if not (math.isfinite(self.holdoff_max_s) and self.holdoff_max_s >= self.holdoff_s):
+            raise ConfigError(
+                f"konsens.holdoff_max_s: must be >= holdoff_s ({self.holdoff_s}), not"
+                f" {self.holdoff_max_s!r}"
+            )
         if self.max_future_s < 0:
             raise ConfigError("konsens.max_future_s: must be >= 0")
         if (self.tls_cert is None) != (self.tls_key is None):

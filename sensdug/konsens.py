@@ -94,6 +94,8 @@ class KonsensStats:
     cut_unread: int = 0  # did not read its acks for idle_timeout_s
     cut_grace: int = 0  # no valid (authorized) message within auth_grace_s
     cut_handshake: int = 0  # TLS handshake failed or timed out
+    holdoffs: int = 0  # an address held off after one of the cuts above
+    refused_holdoff: int = 0  # closed at accept (before TLS): its address is held off
     db_outages: int = 0  # transitions MongoDB up -> down
 
     def count_error(self, code: str) -> None:
@@ -300,6 +302,62 @@ class _Batcher:
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
+class HoldOff:
+    """Peer addresses refused at accept after abuse (times are the caller's monotonic s).
+
+    :meth:`strike` holds an address off for ``first_s``, doubled at each strike up to
+    ``max_s`` while it is remembered; an address is forgotten ``max_s`` after its hold-off
+    ended (it starts again at ``first_s``). A strike while held off changes nothing (its
+    other connections were accepted before). At most ``max_peers`` addresses are kept: the
+    least recently struck is forgotten first, so the table is bounded whatever the number
+    of addresses an attacker has. ``first_s`` = 0: never holds off."""
+
+    def __init__(self, first_s: float, max_s: float, max_peers: int) -> None:
+        self.first_s, self.max_s, self.max_peers = first_s, max_s, max_peers
+        self._peers: collections.OrderedDict[str, tuple[float, float]] = (
+            collections.OrderedDict()
+        )  # address -> (held off until, length of that hold-off s), oldest strike first
+
+    def __len__(self) -> int:
+        return len(self._peers)
+
+    def strike(self, addr: str, now: float) -> float:
+        """Hold ``addr`` off from ``now``; the new hold-off's length, s (0: none new)."""
+        if self.first_s <= 0:
+            return 0.0
+        self._forget(now)
+        prev = self._peers.get(addr)
+        if prev is not None and now < prev[0]:
+            return 0.0
+        length = self.first_s if prev is None else min(2 * prev[1], self.max_s)
+        self._peers.pop(addr, None)
+        self._peers[addr] = (now + length, length)
+        while len(self._peers) > self.max_peers:
+            self._peers.popitem(last=False)
+        return length
+
+    def held(self, addr: str, now: float) -> float:
+        """How long ``addr`` is still held off at ``now``, s (0: accept it)."""
+        self._forget(now)
+        prev = self._peers.get(addr)
+        return max(0.0, prev[0] - now) if prev is not None else 0.0
+
+    def _forget(self, now: float) -> None:
+        """Forget, oldest strike first, the addresses whose hold-off ended ``max_s`` ago
+        (amortised O(1); one struck later but forgotten sooner waits for those before)."""
+        peers = self._peers
+        while peers:
+            addr, (until, _) = next(iter(peers.items()))
+            if now < until + self.max_s:
+                return
+            del peers[addr]
+
+
+def _address(peer: object) -> str:
+    """The host part of an accepted socket's peer (``(host, port, ...)``)."""
+    return str(peer[0]) if isinstance(peer, tuple) and peer else str(peer)
+
+
 _Reply = asyncio.Future[Ack] | Ack | None  # None: the last item, close after it
 
 
@@ -325,6 +383,7 @@ class Konsens:
         self._conns: set[asyncio.Task[Any]] = set()
         self._writers: set[asyncio.StreamWriter] = set()
         self._ssl: ssl.SSLContext | None = None
+        self.holdoff = HoldOff(cfg.holdoff_s, cfg.holdoff_max_s, cfg.holdoff_peers)
         self.port = 0
 
     @property
@@ -412,6 +471,11 @@ class Konsens:
                 log.warning("accept failed: %s", err)
                 await asyncio.sleep(0.1)
                 continue
+            held_s = self.holdoff.held(_address(peer), loop.time())
+            if held_s > 0:  # cheap: no TLS handshake, no task; logged when it was struck
+                self.stats.refused_holdoff += 1
+                self._refuse(conn, f"held off for {held_s:.0f} s after abuse")
+                continue
             if self.stats.active >= self.cfg.max_connections:
                 self.stats.refused_limit += 1
                 log.warning(
@@ -419,16 +483,30 @@ class Konsens:
                     peer,
                     self.cfg.max_connections,
                 )
-                if self._ssl is None:  # a TLS client could not read a plain-text answer
-                    with contextlib.suppress(OSError):  # a fresh socket: the send fits
-                        conn.send(encode_ack(Ack(None, False, "busy", "connection limit reached")))
-                conn.close()
+                self._refuse(conn, "connection limit reached")
                 continue
             self.stats.connections += 1
             self.stats.active += 1
             task = loop.create_task(self._connection(conn, peer, loop.time()))
             self._conns.add(task)
             task.add_done_callback(self._conns.discard)
+
+    def _refuse(self, conn: socket.socket, detail: str) -> None:
+        """Close a just accepted ``conn``; on plain TCP after one ``busy`` ack (resend
+        later) saying ``detail`` (a TLS client could not read a plain-text answer)."""
+        if self._ssl is None:
+            with contextlib.suppress(OSError):  # a fresh socket: the send fits
+                conn.send(encode_ack(Ack(None, False, "busy", detail)))
+        conn.close()
+
+    def _strike(self, peer: object) -> None:
+        """``peer``'s connection was cut for abuse: hold its address off (logged once per
+        hold-off: refusals meanwhile are only counted)."""
+        addr = _address(peer)
+        held_s = self.holdoff.strike(addr, asyncio.get_running_loop().time())
+        if held_s > 0:
+            self.stats.holdoffs += 1
+            log.info("holding off %s for %g s: its connections are refused at accept", addr, held_s)
 
     async def _connection(self, conn: socket.socket, peer: object, accepted: float) -> None:
         writer: asyncio.StreamWriter | None = None
@@ -488,6 +566,7 @@ class Konsens:
         except (ssl.SSLError, OSError, TimeoutError) as err:  # ConnectionError is an OSError
             self.stats.cut_handshake += 1
             log.info("TLS handshake with %s failed: %s", peer, err or type(err).__name__)
+            self._strike(peer)
             conn.close()
             return None
         finally:
@@ -550,6 +629,7 @@ class Konsens:
                         return  # the ack writer gave up (it aborted the socket)
                     if n_errors >= cfg.flood_errors:
                         self.stats.cut_flood += 1
+                        self._strike(peer)
                         log.warning(
                             "cut off %s: %d errors in its last %d lines",
                             peer,
@@ -566,7 +646,9 @@ class Konsens:
                 await replier  # also retrieves a write error that ended it
 
     def _cut(self, why: str, peer: object) -> None:
-        """Count and log the end of a connection by one of its deadlines."""
+        """Count and log the end of a connection by one of its deadlines; its address is
+        held off."""
+        self._strike(peer)
         if why == "grace":
             self.stats.cut_grace += 1
             log.info(
@@ -637,6 +719,7 @@ class Konsens:
                     await asyncio.wait_for(writer.drain(), self.cfg.idle_timeout_s)
                 except TimeoutError:
                     self.stats.cut_unread += 1
+                    self._strike(peer)
                     log.warning(
                         "cut off %s: it did not read its acks for %g s",
                         peer,

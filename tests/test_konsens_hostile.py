@@ -9,6 +9,7 @@ generous safety-net timeouts; nothing asserts on elapsed time.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import socket
@@ -252,6 +253,99 @@ def test_tls_handshake_within_the_grace_period(
         finally:
             s.close()
         wait_for(lambda: k.stats.cut_handshake == 1, what="the handshake counted as cut")
+
+
+# --------------------------------------------------------------------------- hold-off
+
+
+def from_addr(port: int, host: str) -> socket.socket:
+    """A TCP connection to KONSENS from the loopback address ``host`` (Linux routes all of
+    127/8 to lo: each address stands for another host)."""
+    return socket.create_connection(("127.0.0.1", port), WAIT_S, source_address=(host, 0))
+
+
+def flood(port: int, host: str, n: int = 32) -> list[bytes]:
+    """``n`` bad lines from ``host`` (a flood cut at the defaults): its acks up to EOF."""
+    with from_addr(port, host) as s, s.makefile("rb") as f:
+        s.sendall(b"{\n" * n)
+        return list(iter(f.readline, b""))
+
+
+def refused_at_accept(port: int, host: str) -> bool:
+    """A new connection from ``host`` that sends a valid line is closed without reading it
+    (True: at most one ``busy`` ack, then EOF or a reset as the line was unread), or the
+    line is stored (False)."""
+    with from_addr(port, host) as s, s.makefile("rb") as f:
+        try:
+            s.sendall(as_line(wifi_doc(f"probe-{host}", node="probe")))
+            first = f.readline()
+            if first and json.loads(first)["ok"]:
+                return False
+            assert not first or b"held off" in first, first
+            assert f.readline() == b""
+        except ConnectionResetError:  # closed with our line unread
+            pass
+        return True
+
+
+def test_a_flood_cut_address_is_refused_at_accept_during_its_holdoff(
+    mongo_server: MongoServer, mongo_db: str
+) -> None:
+    cfg = konsens_config(mongo_server, mongo_db, holdoff_s=0.5, holdoff_max_s=2.0)
+    with KonsensInThread(cfg) as k:
+        good = LineClient(k.port)  # 127.0.0.1: another host than the flooder
+        assert len(flood(k.port, "127.0.0.2")) == 32 and k.stats.cut_flood == 1
+        assert k.stats.holdoffs == 1
+        assert refused_at_accept(k.port, "127.0.0.2")
+        assert k.stats.refused_holdoff == 1 and k.stats.connections == 2  # never served
+        assert good.exchange(wifi_doc("g1")) == {"ack": "g1", "ok": True}  # open: served
+        assert LineClient(k.port).exchange(wifi_doc("g2")) == {"ack": "g2", "ok": True}  # new
+        wait_for(lambda: not refused_at_accept(k.port, "127.0.0.2"), what="the hold-off to end")
+        assert len(flood(k.port, "127.0.0.2")) == 32  # served again, and cut again
+        assert k.stats.holdoffs == 2 and refused_at_accept(k.port, "127.0.0.2")
+
+
+def test_holdoff_zero_never_refuses(mongo_server: MongoServer, mongo_db: str) -> None:
+    cfg = konsens_config(mongo_server, mongo_db)
+    assert cfg.holdoff_s == 0  # the default: off (on loopback every client shares one address)
+    with KonsensInThread(cfg) as k:
+        for _ in range(3):
+            assert len(flood(k.port, "127.0.0.2")) == 32
+        assert k.stats.cut_flood == 3 and k.stats.holdoffs == k.stats.refused_holdoff == 0
+
+
+def test_a_failed_tls_handshake_holds_its_address_off_before_tls(
+    mongo_server: MongoServer, mongo_db: str, tmp_path: Path
+) -> None:
+    cert, key = make_cert(tmp_path)
+    cfg = konsens_config(mongo_server, mongo_db, tls_cert=str(cert), tls_key=str(key),
+                         holdoff_s=60.0, holdoff_max_s=60.0)  # fmt: skip
+    with KonsensInThread(cfg) as k:
+        with from_addr(k.port, "127.0.0.3") as s:
+            s.sendall(b"not a ClientHello\r\n\r\n")
+            with contextlib.suppress(ConnectionResetError):
+                while s.recv(4096):  # a TLS alert, then closed
+                    pass
+        wait_for(lambda: k.stats.cut_handshake == 1, what="the failed handshake")
+        with from_addr(k.port, "127.0.0.3") as s:
+            assert s.recv(1) == b""  # closed at accept: no handshake, no busy line under TLS
+        assert k.stats.refused_holdoff == 1 and k.stats.cut_handshake == 1
+        c = LineClient(k.port, client_context(cert))  # another address: a full handshake
+        assert c.exchange(wifi_doc("tls")) == {"ack": "tls", "ok": True}
+
+
+def test_the_holdoff_table_is_bounded(mongo_server: MongoServer, mongo_db: str) -> None:
+    cfg = konsens_config(mongo_server, mongo_db, holdoff_s=60.0, holdoff_max_s=60.0,
+                         holdoff_peers=4)  # fmt: skip
+    with KonsensInThread(cfg) as k:
+        assert k.server is not None
+        hosts = [f"127.0.0.{i}" for i in range(2, 12)]
+        for host in hosts:
+            assert len(flood(k.port, host)) == 32
+            assert len(k.server.holdoff) <= 4
+        assert k.stats.holdoffs == 10
+        assert all(refused_at_accept(k.port, h) for h in hosts[-4:])  # the newest 4 held
+        assert not refused_at_accept(k.port, hosts[0])  # the oldest forgotten: served
 
 
 # --------------------------------------------------------------------------- payloads
