@@ -52,6 +52,7 @@ from sensdug.protocol import encode_line
 
 KINDS = ("non-reader", "slowloris", "poisoner", "handshake-only")
 WINDOW = 64
+STUCK_S = 3.0  # a non-reader whose sends made no progress this long is stuck, s
 
 
 def proc_conns(pid: int, port: int) -> int:
@@ -82,6 +83,12 @@ def proc_rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def proc_cpu_s(pid: int) -> float:
+    """CPU time (user + system) process ``pid`` used so far, s (its threads included)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def start_konsens(uri: str, db: str, conf: Path) -> tuple[subprocess.Popen[str], int]:
     cmd = [sys.executable, "-c", "from sensdug.cli import konsens_main as m; raise SystemExit(m())",
            "--log-level", "error", "serve", "--config", str(conf), "--listen", "127.0.0.1:0",
@@ -103,16 +110,18 @@ class Link:
         self.port = port
         self.ctx = ssl.create_default_context(cafile=str(cert)) if cert else None
 
-    def raw(self, rcvbuf: int | None = None) -> socket.socket:
+    def raw(self, rcvbuf: int | None = None, source: str | None = None) -> socket.socket:
         s = socket.socket()
         if rcvbuf:
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        if source:
+            s.bind((source, 0))
         s.settimeout(10)
         s.connect(("127.0.0.1", self.port))
         return s
 
-    def open(self, rcvbuf: int | None = None) -> socket.socket:
-        s = self.raw(rcvbuf)
+    def open(self, rcvbuf: int | None = None, source: str | None = None) -> socket.socket:
+        s = self.raw(rcvbuf, source)
         if self.ctx is not None:
             s = self.ctx.wrap_socket(s, server_hostname="localhost")
         return s
@@ -166,11 +175,38 @@ def good_run(link: Link, agents: int, k: int) -> dict[str, float]:
     }
 
 
+def hostile_source(i: int) -> str:
+    """The loopback address hostile client ``i`` connects from: 127.0.0.2 on (its own
+    host; Linux routes all of 127/8 to lo), the good clients' is 127.0.0.1."""
+    return f"127.0.{(i + 2) // 256}.{(i + 2) % 256}"
+
+
+class Tally:
+    """Per kind: connections made (TCP connects, also those KONSENS refuses at accept)
+    and open now (thread-safe)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.made = dict.fromkeys(KINDS, 0)
+        self.open = dict.fromkeys(KINDS, 0)
+
+    def add(self, name: str, made: int, open_: int) -> None:
+        with self._lock:
+            self.made[name] += made
+            self.open[name] += open_
+
+    def snapshot(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            return {"made": dict(self.made), "open": dict(self.open)}
+
+
 def hostile(
-    kind: int, link: Link, stop: threading.Event, counts: dict[str, int], stuck: threading.Event
-) -> None:
-    """One hostile client of ``KINDS[kind]`` until ``stop``, reconnecting when closed; a
-    non-reader sets ``stuck`` once KONSENS stopped reading it (the others at once)."""
+    kind: int, link: Link, stop: threading.Event, tally: Tally, stuck: threading.Event,
+    source: str | None = None,
+) -> None:  # fmt: skip
+    """One hostile client of ``KINDS[kind]`` from ``source`` until ``stop``, reconnecting
+    when closed; a non-reader sets ``stuck`` once KONSENS stopped reading it (the others
+    at once)."""
     name = KINDS[kind]
     node = f"evil{kind}"
     if name != "non-reader":
@@ -181,20 +217,24 @@ def hostile(
                          "t": time.time(), "readings": [reading]}).encode() + b"\n"  # fmt: skip
     while not stop.is_set():
         try:
-            s = link.raw() if name == "handshake-only" else link.open(4096)
-        except OSError:
+            s = link.raw(source=source) if name == "handshake-only" else link.open(4096, source)
+        except OSError:  # refused (at accept, before TLS: a reset or an EOF in the handshake)
+            tally.add(name, 1, 0)
             stop.wait(0.2)
             continue
-        counts[name] += 1
+        tally.add(name, 1, 1)
         s.settimeout(0.5)
         try:
             if name == "non-reader":
-                with_room = True
-                while with_room and not stop.is_set():
+                burst, progress = valid * 200, time.monotonic()
+                # stuck: KONSENS read nothing more for STUCK_S (its buffers hold little:
+                # it stopped reading this socket, not merely slow on a loaded machine)
+                while time.monotonic() - progress < STUCK_S and not stop.is_set():
                     try:
-                        s.sendall(valid * 200)
+                        s.send(burst)
+                        progress = time.monotonic()
                     except TimeoutError:
-                        with_room = False  # the server stopped reading this socket
+                        pass
                 stuck.set()
                 stop.wait(3600)  # hold it, never reading, until the run ends
             elif name == "slowloris":
@@ -220,6 +260,7 @@ def hostile(
             pass
         finally:
             s.close()
+            tally.add(name, 0, -1)
 
 
 def log(text: str) -> None:
@@ -240,13 +281,13 @@ def run(args: Any, uri: str) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="konsens-hostile-") as tmp:
         conf = Path(tmp) / "konsens.toml"
         cert = None
-        if args.plain:
-            conf.write_text("[konsens]\n")
-        else:
+        conf_text = f"[konsens]\nholdoff_s = {args.holdoff_s}\n"
+        if not args.plain:
             from realparts_konsens import make_cert
 
             cert, key = make_cert(Path(tmp))
-            conf.write_text(f'[konsens]\ntls_cert = "{cert}"\ntls_key = "{key}"\n')
+            conf_text += f'tls_cert = "{cert}"\ntls_key = "{key}"\n'
+        conf.write_text(conf_text)
         db = f"bench_hostile_{uuid.uuid4().hex[:8]}"
         proc, port = start_konsens(uri, db, conf)
         link = Link(port, cert)
@@ -254,13 +295,16 @@ def run(args: Any, uri: str) -> dict[str, Any]:
             good_run(link, args.agents, max(10, args.messages // 5))  # warm-up
             time.sleep(0.5)
             fds0, rss0 = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
+            cpu = proc_cpu_s(proc.pid)
             alone = good_run(link, args.agents, args.messages)
+            alone["konsens_cpu_s"] = proc_cpu_s(proc.pid) - cpu
             log(f"alone: {alone}")
             # the hostile clients run in a process of their own: in this one they would
             # share the good clients' interpreter (GIL, TLS work) and slow the measuring side
             t_bad = time.perf_counter()
+            nice = ["nice", "-n", str(args.hostile_nice)] if args.hostile_nice else []
             child = subprocess.Popen(
-                [sys.executable, str(Path(__file__).resolve()), "--hostile-child", str(port),
+                [*nice, sys.executable, str(Path(__file__).resolve()), "--hostile-child", str(port),
                  "--hostile", str(args.hostile), "--max-s", str(args.max_s),
                  *(["--cert", str(cert)] if cert else [])],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
@@ -273,14 +317,20 @@ def run(args: Any, uri: str) -> dict[str, Any]:
                 log(f"non-readers stuck: {all_stuck} after {burst_s:.1f} s")
                 time.sleep(args.settle_s)  # and what they queued is written; the rest hold on
                 fds_during = proc_conns(proc.pid, port)
+                child.stdin.write("mark\n")
+                child.stdin.flush()
+                at_start = json.loads(child.stdout.readline() or "{}")
+                cpu, cpu_bad = proc_cpu_s(proc.pid), proc_cpu_s(child.pid)
                 try:
                     under = good_run(link, args.agents, args.messages)
                 finally:
                     rss_during = proc_rss_mb(proc.pid)
+                    under["konsens_cpu_s"] = proc_cpu_s(proc.pid) - cpu
+                    under["hostile_cpu_s"] = proc_cpu_s(child.pid) - cpu_bad
                     child.stdin.write("stop\n")
                     child.stdin.flush()
                 log(f"under attack: {under}")
-                counts = json.loads(child.stdout.readline() or "{}")
+                at_stop = json.loads(child.stdout.readline() or "{}")
                 child.wait(args.max_s + 10)
             finally:
                 if child.poll() is None:
@@ -311,8 +361,17 @@ def run(args: Any, uri: str) -> dict[str, Any]:
         "hostile_messages_per_s": round(under["messages_per_s"], 1),
         "hostile_ack_p99_ms": round(under["ack_p99_ms"], 1),
         "ratio": round(under["messages_per_s"] / alone["messages_per_s"], 3),
+        "alone_konsens_cpu_s": round(alone["konsens_cpu_s"], 2),  # during the good run
+        "hostile_konsens_cpu_s": round(under["konsens_cpu_s"], 2),
+        "hostile_process_cpu_s": round(under["hostile_cpu_s"], 2),
         "after_messages_per_s": round(again["messages_per_s"], 1),
-        "hostile_connections": counts,
+        "hostile_connections": at_stop["made"],  # from their start to the stop
+        "hostile_connections_in_window": {  # while the good clients were measured
+            k: at_stop["made"][k] - at_start["made"][k] for k in KINDS
+        },
+        "hostile_open_at_window_start": at_start["open"],
+        "holdoff_s": args.holdoff_s,
+        "hostile_nice": args.hostile_nice,
         "non_readers_stuck": all_stuck,
         "non_reader_burst_s": round(burst_s, 2),
         "settle_s": args.settle_s,
@@ -328,25 +387,29 @@ def run(args: Any, uri: str) -> dict[str, Any]:
 
 def hostile_child(port: int, cert: str | None, n: int, max_s: float) -> None:
     """The hostile clients in this process, for ``run``: prints ``stuck`` (or ``not
-    stuck`` after ``max_s``) once every non-reader is stuck, then runs them until a line
-    on stdin, then prints the connection counts as one JSON line."""
+    stuck`` after ``max_s``) once every non-reader is stuck, then runs them; at each line
+    on stdin prints the :class:`Tally` as one JSON line, and after ``stop`` ends them."""
     link = Link(port, Path(cert) if cert else None)
     stop = threading.Event()
-    counts = dict.fromkeys(KINDS, 0)
+    tally = Tally()
     stuck = [threading.Event() for _ in range(n)]
     bad = [threading.Thread(target=hostile, daemon=True,
-                            args=(i % len(KINDS), link, stop, counts, stuck[i]))
+                            args=(i % len(KINDS), link, stop, tally, stuck[i], hostile_source(i)))
            for i in range(n)]  # fmt: skip
     for th in bad:
         th.start()
     ok = wait_until(lambda: all(e.is_set() for e in stuck), max_s)
     print("stuck" if ok else "not stuck", flush=True)
-    sys.stdin.readline()
+    while (line := sys.stdin.readline().strip()) != "stop":
+        if not line:
+            break
+        print(json.dumps(tally.snapshot()), flush=True)
+    at_stop = tally.snapshot()
     stop.set()
     deadline = time.monotonic() + max_s  # one bound for all of them
     for th in bad:
         th.join(max(0.0, deadline - time.monotonic()))
-    print(json.dumps(counts), flush=True)
+    print(json.dumps(at_stop), flush=True)
 
 
 def main() -> None:
@@ -367,6 +430,10 @@ def main() -> None:
                    help="after the non-readers are stuck, before measuring, s")  # fmt: skip
     p.add_argument("--max-s", type=float, default=60.0, help="bound of every wait, s")
     p.add_argument("--plain", action="store_true", help="plain TCP instead of TLS")
+    p.add_argument("--holdoff-s", type=float, default=1.0,
+                   help="KONSENS holdoff_s (0: off, the loopback default)")  # fmt: skip
+    p.add_argument("--hostile-nice", type=int, default=0,
+                   help="nice of the hostile clients' process (0: as the rest)")  # fmt: skip
     p.add_argument("--mongo", help="MongoDB URI (default: start nx-27017 for the run)")
     args = p.parse_args()
     from realparts_mongo import MongoServer
@@ -384,7 +451,11 @@ def main() -> None:
         f"{r['hostile_messages_per_s']:,.0f} messages/s, ack p99 {r['hostile_ack_p99_ms']:.1f} ms"
         f"\nratio {r['ratio']:.3f} (target >= 0.8); after they left: "
         f"{r['after_messages_per_s']:,.0f} messages/s\nhostile connections made: "
-        f"{r['hostile_connections']}\nconnections held before / during / after: "
+        f"{r['hostile_connections']}, of them in the measured window: "
+        f"{r['hostile_connections_in_window']}; open at its start: "
+        f"{r['hostile_open_at_window_start']}\n"
+        f"holdoff_s {r['holdoff_s']}, hostile process nice {r['hostile_nice']}"
+        f"\nconnections held before / during / after: "
         f"{r['slots_before']} / {r['slots_during']} / {r['slots_after']} (back to baseline: "
         f"{r['slots_back_to_baseline']})"
         f"\nRSS MB before / during / after: {r['rss_mb_before']} / {r['rss_mb_during']} / "

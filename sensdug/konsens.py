@@ -64,11 +64,16 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 READ_CHUNK = 65536
-WRITE_BUFFER_BYTES = 65536  # unsent acks of one connection before the writer waits
+WRITE_BUFFER_BYTES = 8192  # unsent acks of one connection before the writer waits
 # The kernel's send buffer of a connection (Linux doubles it): acks are small, and without
 # a cap autotuning lets a client that never reads pin megabytes and make KONSENS answer
 # tens of thousands of lines before back-pressure reaches it.
-SEND_BUFFER_BYTES = 65536
+SEND_BUFFER_BYTES = 8192
+# The kernel's receive buffer of a connection (Linux doubles it): what a client can push
+# ahead of KONSENS reading it. Autotuned it grows to megabytes per connection (256 of
+# them: a gigabyte of kernel memory), and a non-reader's lines in it are decoded long
+# after it stopped sending; 64 KiB still holds a window of sensdug's lines in flight.
+RECEIVE_BUFFER_BYTES = 65536
 
 
 @dataclass(slots=True)
@@ -518,6 +523,7 @@ class Konsens:
             if streams is None:
                 return
             reader, writer = streams
+            writer.transport.set_write_buffer_limits(WRITE_BUFFER_BYTES)
             self._writers.add(writer)
             await self._serve(reader, writer, peer, accepted)
         except (ConnectionError, ssl.SSLError, OSError) as err:
@@ -757,6 +763,8 @@ async def _listen(host: str, port: int) -> list[socket.socket]:
             sock = socket.socket(family, kind, proto)
             socks.append(sock)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            # inherited by accepted sockets (before listen: the window scale follows it)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
             if family == socket.AF_INET6:
                 sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
             if port == 0 and socks[0] is not sock:  # port 0: the first one's, everywhere
