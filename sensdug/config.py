@@ -50,6 +50,7 @@ class KonsensConfig:
     holdoff_s: float = 0.0  # > 0: an address cut off for abuse is refused at accept this
     holdoff_max_s: float = 60.0  # long, doubling per repeat up to this (0: off; see toml)
     holdoff_peers: int = 4096  # addresses held off or remembered at most (oldest forgotten)
+    release_memory_s: float = 10.0  # after activity, freed heap goes back to the OS (0: off)
     max_pending: int = 20_000  # messages waiting for MongoDB; beyond: "busy"
     max_pending_bytes: int = 64 * 2**20  # their estimated memory; beyond: "busy"
     max_inflight_per_connection: int = 64  # unanswered lines read ahead (sensdug window)
@@ -87,6 +88,10 @@ class KonsensConfig:
             raise ConfigError(
                 f"konsens.holdoff_max_s: must be >= holdoff_s ({self.holdoff_s}), not"
                 f" {self.holdoff_max_s!r}"
+            )
+        if not (math.isfinite(self.release_memory_s) and self.release_memory_s >= 0):
+            raise ConfigError(
+                f"konsens.release_memory_s: must be >= 0 seconds, not {self.release_memory_s!r}"
             )
         if self.max_future_s < 0:
             raise ConfigError("konsens.max_future_s: must be >= 0")

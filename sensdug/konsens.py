@@ -30,6 +30,8 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import ctypes
+import functools
 import hmac
 import logging
 import socket
@@ -102,6 +104,7 @@ class KonsensStats:
     holdoffs: int = 0  # an address held off after one of the cuts above
     refused_holdoff: int = 0  # closed at accept (before TLS): its address is held off
     db_outages: int = 0  # transitions MongoDB up -> down
+    memory_releases: int = 0  # free heap given back to the OS (release_memory_s)
 
     def count_error(self, code: str) -> None:
         """One more error ack with ``code``."""
@@ -358,6 +361,24 @@ class HoldOff:
             del peers[addr]
 
 
+@functools.cache
+def _malloc_trim() -> Callable[[int], int] | None:
+    """glibc's ``malloc_trim``, None where the C library has none (musl, macOS)."""
+    try:
+        return ctypes.CDLL(None).malloc_trim  # type: ignore[no-any-return]
+    except (OSError, AttributeError):
+        return None
+
+
+def _trim_heap() -> bool:
+    """Give the C heap's free pages back to the OS; False where that is not possible."""
+    trim = _malloc_trim()
+    if trim is None:
+        return False
+    trim(0)
+    return True
+
+
 def _address(peer: object) -> str:
     """The host part of an accepted socket's peer (``(host, port, ...)``)."""
     return str(peer[0]) if isinstance(peer, tuple) and peer else str(peer)
@@ -383,7 +404,7 @@ class Konsens:
         self._store = store or Store(cfg.mongo, cfg.db, timeout_s=cfg.db_timeout_s)
         self._clock = clock
         self._listeners: list[socket.socket] = []
-        self._acceptors: list[asyncio.Task[None]] = []
+        self._acceptors: list[asyncio.Task[None]] = []  # and the memory release task
         self._batcher: _Batcher | None = None
         self._conns: set[asyncio.Task[Any]] = set()
         self._writers: set[asyncio.StreamWriter] = set()
@@ -424,6 +445,8 @@ class Konsens:
         self._batcher.start()
         loop = asyncio.get_running_loop()
         self._acceptors = [loop.create_task(self._accept(sock)) for sock in self._listeners]
+        if self.cfg.release_memory_s > 0:  # cancelled with the acceptors
+            self._acceptors.append(loop.create_task(self._release_memory()))
         self.port = int(self._listeners[0].getsockname()[1])
         log.info(
             "KONSENS listening on %s:%d (%s, auth %s), MongoDB %s db %s",
@@ -462,6 +485,19 @@ class Konsens:
             await asyncio.sleep(0.01)
         self._store.close()
         log.info("KONSENS stopped: %s", self.stats)
+
+    async def _release_memory(self) -> None:
+        """Every ``release_memory_s``, when connections or batches ended since the last
+        time, give the C heap's free pages back to the OS (:func:`_trim_heap`): what a burst
+        of connections allocated (TLS buffers, decoded documents, BSON of batches in the
+        writer threads) is freed at its end, but glibc keeps the pages; ~1 ms a call."""
+        seen = (-1, -1)
+        while True:
+            await asyncio.sleep(self.cfg.release_memory_s)
+            now = (self.stats.connections - self.stats.active, self.stats.batches)
+            if now != seen and _trim_heap():
+                self.stats.memory_releases += 1
+            seen = now
 
     # ------------------------------------------------------------------ connections
 

@@ -127,6 +127,32 @@ def test_clients_that_never_read_their_acks_free_their_slots(
         k.stop()
 
 
+@pytest.mark.parametrize("tls", [False, True])
+def test_a_client_that_never_reads_gets_few_lines_answered(
+    mongo_server: MongoServer, mongo_db: str, tmp_path: Path, tls: bool
+) -> None:
+    # what KONSENS decodes for a client that never reads is bounded by the acks its
+    # buffers hold (8 KiB unsent, an 8 KiB send buffer) and its 64 KiB receive buffer:
+    # with autotuned buffers one such client cost 7,722 (plain) / 15,484 (TLS) lines
+    over: dict[str, Any] = {}
+    if tls:
+        cert, key = make_cert(tmp_path)
+        over = {"tls_cert": str(cert), "tls_key": str(key)}
+    with KonsensInThread(konsens_config(mongo_server, mongo_db, **over)) as k:
+        s = socket.socket()
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        s.connect(("127.0.0.1", k.port))
+        if tls:
+            s = client_context(cert).wrap_socket(s, server_hostname="localhost")
+        s.settimeout(5.0)  # a send blocked this long: KONSENS stopped reading this socket
+        lines = b"".join(as_line(wifi_doc(f"m{i}", n=30)) for i in range(100))
+        with s, contextlib.suppress(OSError):
+            while True:
+                s.sendall(lines)
+            # no line of it read now, none answered
+        assert 0 < k.stats.lines <= 3000
+
+
 def test_a_reply_put_never_waits_for_an_ack_writer_that_ended() -> None:
     # the one step every way out of a connection (a line, EOF, the flood cut) takes: the
     # reader hands the ack writer an item; a writer that gave up must not strand it
@@ -609,6 +635,27 @@ def test_a_connection_reset_before_its_acks_releases_its_pending_bytes(
         c = LineClient(k.port)
         c.send(b"".join(as_line(wifi_doc(f"g{i}", node="good", n=30)) for i in range(8)))
         assert all(a is not None and a["ok"] for a in c.acks(8))  # not "busy"
+
+
+def test_freed_memory_is_given_back_after_activity_only(
+    mongo_server: MongoServer, mongo_db: str
+) -> None:
+    cfg = konsens_config(mongo_server, mongo_db, release_memory_s=0.05)
+    with KonsensInThread(cfg) as k:
+        for i in range(3):
+            c = LineClient(k.port)
+            assert c.exchange(wifi_doc(f"x{i}")) == {"ack": f"x{i}", "ok": True}
+            c.close()
+        wait_for(lambda: k.stats.active == 0 and k.stats.memory_releases >= 1,
+                 what="the heap to be trimmed after the connections ended")  # fmt: skip
+        time.sleep(0.5)  # ten periods without a connection or a batch ending
+        idle = k.stats.memory_releases
+        time.sleep(0.5)
+        assert k.stats.memory_releases == idle  # nothing ended: nothing to give back
+    with KonsensInThread(konsens_config(mongo_server, mongo_db, release_memory_s=0)) as k:
+        assert LineClient(k.port).exchange(wifi_doc("y")) == {"ack": "y", "ok": True}
+        time.sleep(0.2)
+        assert k.stats.memory_releases == 0  # off
 
 
 def test_writes_are_journaled_by_default(mongo_server: MongoServer, mongo_db: str) -> None:
