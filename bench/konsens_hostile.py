@@ -250,12 +250,16 @@ def hostile(
                             raise ConnectionError("cut off")
                     stop.wait(0.1)
             else:  # handshake-only: hold the connection until the server closes it
+                held = 0
                 while not stop.is_set():
                     try:
                         if s.recv(1) == b"":
                             break
                     except TimeoutError:
+                        held += 1
                         continue
+                if not held:  # closed at once (refused at accept): as a failed connect
+                    stop.wait(0.2)
         except (OSError, ssl.SSLError):
             pass
         finally:
@@ -337,8 +341,10 @@ def run(args: Any, uri: str) -> dict[str, Any]:
                     child.kill()
                     child.wait(30)
             back = wait_until(lambda: proc_conns(proc.pid, port) <= fds0, args.max_s)
-            fds1, rss1 = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
+            fds1, rss_gone = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
             again = good_run(link, args.agents, args.messages)
+            time.sleep(args.release_s)  # KONSENS gives freed heap back (release_memory_s)
+            rss1 = proc_rss_mb(proc.pid)
         finally:
             proc.terminate()
             try:
@@ -381,7 +387,8 @@ def run(args: Any, uri: str) -> dict[str, Any]:
         "slots_back_to_baseline": back,
         "rss_mb_before": round(rss0, 1),
         "rss_mb_during": round(rss_during, 1),
-        "rss_mb_after": round(rss1, 1),
+        "rss_mb_when_gone": round(rss_gone, 1),  # as the last of them closed
+        "rss_mb_after": round(rss1, 1),  # then a good run and --release-s later
     }
 
 
@@ -432,6 +439,8 @@ def main() -> None:
     p.add_argument("--plain", action="store_true", help="plain TCP instead of TLS")
     p.add_argument("--holdoff-s", type=float, default=1.0,
                    help="KONSENS holdoff_s (0: off, the loopback default)")  # fmt: skip
+    p.add_argument("--release-s", type=float, default=11.0,
+                   help="after they left and a good run, before the last RSS, s")  # fmt: skip
     p.add_argument("--hostile-nice", type=int, default=0,
                    help="nice of the hostile clients' process (0: as the rest)")  # fmt: skip
     p.add_argument("--mongo", help="MongoDB URI (default: start nx-27017 for the run)")
@@ -458,8 +467,8 @@ def main() -> None:
         f"\nconnections held before / during / after: "
         f"{r['slots_before']} / {r['slots_during']} / {r['slots_after']} (back to baseline: "
         f"{r['slots_back_to_baseline']})"
-        f"\nRSS MB before / during / after: {r['rss_mb_before']} / {r['rss_mb_during']} / "
-        f"{r['rss_mb_after']}"
+        f"\nRSS MB before / during / as they left / after: {r['rss_mb_before']} / "
+        f"{r['rss_mb_during']} / {r['rss_mb_when_gone']} / {r['rss_mb_after']}"
     )
     emit(r, args.json, text)
 

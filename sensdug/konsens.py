@@ -207,54 +207,65 @@ class _Batcher:
         job.future.set_result(ack)
 
     async def _writer(self) -> None:
-        loop = asyncio.get_running_loop()
         while True:
             if not self._pending:
                 self._wake.clear()
                 await self._wake.wait()
                 continue
-            batch = []
-            while self._pending and len(batch) < self._cfg.batch_max:
-                job = self._pending.popleft()
-                if job.future.cancelled():  # its connection is gone before the ack: the
-                    self._stats.abandoned += 1  # node resends it, nothing to write for it
-                    self._answer(job, _GONE)
+            # no local keeps a batch: its documents are freed once answered, not held by
+            # an idle writer until the next batch
+            await self._write(self._take())
+
+    def _take(self) -> list[_Job]:
+        """The next batch (at most ``batch_max``), without the jobs whose connection ended
+        before their ack (the node resends them: nothing to write)."""
+        batch = []
+        while self._pending and len(batch) < self._cfg.batch_max:
+            job = self._pending.popleft()
+            if job.future.cancelled():
+                self._stats.abandoned += 1
+                self._answer(job, _GONE)
+            else:
+                batch.append(job)
+        return batch
+
+    async def _write(self, batch: list[_Job]) -> None:
+        """Insert ``batch`` (one ``insert_many`` per tech) and answer each job."""
+        if not batch:
+            return
+        if not self._db_up.is_set():
+            self._fail(batch, "db_unavailable", "MongoDB is unreachable")
+            return
+        loop = asyncio.get_running_loop()
+        by_tech: dict[str, list[_Job]] = {}
+        for job in batch:
+            by_tech.setdefault(job.tech, []).append(job)
+        for tech, jobs in by_tech.items():
+            try:
+                res = await loop.run_in_executor(
+                    self._pool, self._store.insert, tech, [j.doc for j in jobs]
+                )
+            except StoreUnavailable as err:
+                self._down(str(err))
+                self._fail(jobs, "db_unavailable", "MongoDB write failed; resend later")
+                continue
+            except Exception:  # a bug must not stop the writer and strand the acks
+                log.exception("insert of %d documents failed unexpectedly", len(jobs))
+                self._fail(jobs, "db_unavailable", "write failed; resend later")
+                continue
+            self._stats.batches += 1
+            self._stats.stored += res.inserted
+            self._stats.duplicates += res.duplicates
+            failed, unstorable = set(res.failed), set(res.unstorable)
+            for i, job in enumerate(jobs):
+                if i in unstorable:
+                    detail = "MongoDB cannot hold this document (not BSON)"
+                    self._answer(job, Ack(job.msg_id, False, "invalid", detail))
+                elif i in failed:
+                    detail = "MongoDB refused the document"
+                    self._answer(job, Ack(job.msg_id, False, "db_unavailable", detail))
                 else:
-                    batch.append(job)
-            if not batch:
-                continue
-            if not self._db_up.is_set():
-                self._fail(batch, "db_unavailable", "MongoDB is unreachable")
-                continue
-            by_tech: dict[str, list[_Job]] = {}
-            for job in batch:
-                by_tech.setdefault(job.tech, []).append(job)
-            for tech, jobs in by_tech.items():
-                try:
-                    res = await loop.run_in_executor(
-                        self._pool, self._store.insert, tech, [j.doc for j in jobs]
-                    )
-                except StoreUnavailable as err:
-                    self._down(str(err))
-                    self._fail(jobs, "db_unavailable", "MongoDB write failed; resend later")
-                    continue
-                except Exception:  # a bug must not stop the writer and strand the acks
-                    log.exception("insert of %d documents failed unexpectedly", len(jobs))
-                    self._fail(jobs, "db_unavailable", "write failed; resend later")
-                    continue
-                self._stats.batches += 1
-                self._stats.stored += res.inserted
-                self._stats.duplicates += res.duplicates
-                failed, unstorable = set(res.failed), set(res.unstorable)
-                for i, job in enumerate(jobs):
-                    if i in unstorable:
-                        detail = "MongoDB cannot hold this document (not BSON)"
-                        self._answer(job, Ack(job.msg_id, False, "invalid", detail))
-                    elif i in failed:
-                        detail = "MongoDB refused the document"
-                        self._answer(job, Ack(job.msg_id, False, "db_unavailable", detail))
-                    else:
-                        self._answer(job, Ack(job.msg_id, True))
+                    self._answer(job, Ack(job.msg_id, True))
 
     def _fail(self, jobs: list[_Job], code: str, detail: str) -> None:
         for job in jobs:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import os
 import socket
@@ -18,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+import tracemalloc
 from pathlib import Path
 from typing import Any
 
@@ -658,6 +660,30 @@ def test_freed_memory_is_given_back_after_activity_only(
         assert k.stats.memory_releases == 0  # off
 
 
+def test_an_idle_writer_does_not_hold_its_last_batch(
+    mongo_server: MongoServer, mongo_db: str
+) -> None:
+    cfg = konsens_config(mongo_server, mongo_db, writers=1, max_inflight_per_connection=500)
+    store = GatedStore(cfg.mongo, cfg.db, timeout_s=cfg.db_timeout_s)
+    tracemalloc.start()
+    try:
+        with KonsensInThread(cfg, store=store) as k:
+            c = LineClient(k.port)
+            gc.collect()
+            before = tracemalloc.get_traced_memory()[0]
+            c.send(b"".join(as_line(wifi_doc(f"h{i}", n=30)) for i in range(500)))
+            wait_for(lambda: k.stats.lines == 500, what="500 lines queued behind the gate")
+            store.gate.set()  # the writer's last batch: about 499 documents (~7 MB)
+            assert all(a is not None and a["ok"] for a in c.acks(500))
+            wait_for(lambda: k.server is not None and k.server.pending_bytes == 0,
+                     what="every job answered")  # fmt: skip
+            gc.collect()
+            grown = tracemalloc.get_traced_memory()[0] - before
+            assert grown < 2_000_000, f"{grown} B still held after the batch was answered"
+    finally:
+        tracemalloc.stop()
+
+
 def test_writes_are_journaled_by_default(mongo_server: MongoServer, mongo_db: str) -> None:
     store = Store(mongo_server.uri, mongo_db)
     try:
@@ -698,11 +724,14 @@ def test_hostile_benchmark_runs_small() -> None:
     root = Path(__file__).resolve().parent.parent
     r = subprocess.run(
         [sys.executable, str(root / "bench" / "konsens_hostile.py"), "--agents", "1",
-         "--messages", "10", "--hostile", "4", "--settle-s", "0.2", "--plain", "--json"],
+         "--messages", "10", "--hostile", "4", "--settle-s", "0.2", "--release-s", "0",
+         "--plain", "--json"],
         capture_output=True, text=True, timeout=300, env={**os.environ, "MONGODB_URI": ""},
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["hostile"] == 4 and out["alone_messages_per_s"] > 0 and out["ratio"] > 0
     assert all(n >= 1 for n in out["hostile_connections"].values())
+    assert set(out["hostile_connections_in_window"]) == set(out["hostile_connections"])
+    assert out["holdoff_s"] == 1.0 and out["rss_mb_after"] > 0
     assert out["slots_back_to_baseline"] is True
