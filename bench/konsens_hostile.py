@@ -1,23 +1,36 @@
 """KONSENS under hostile clients: good traffic with and without 50 of them running.
 
 Runs a real ``konsens serve`` (its own process, TLS on with a self-signed certificate made
-by ``openssl``, unless ``--plain``) against a MongoDB server (``--mongo URI``, else an
-nx-27017 started for the run). Good clients are agent threads as in
-bench/konsens_ingest.py: each sends K messages of 30 WiFi readings in windows of 64 lines
-and reads one ack per line; measured are messages/s from the first line to the last ack
-and the p99 of the per-message ack latency (a window's send to that message's ack).
+by ``openssl``, unless ``--plain``; ``holdoff_s`` from ``--holdoff-s``, 1 s) against a
+MongoDB server (``--mongo URI``, else an nx-27017 started for the run). Good clients are
+agent threads as in bench/konsens_ingest.py: each sends K messages of 30 WiFi readings in
+windows of 64 lines and reads one ack per line; measured are messages/s from the first
+line to the last ack and the p99 of the per-message ack latency (a window's send to that
+message's ack), and the CPU time the KONSENS process used meanwhile (from /proc).
 
-The good run is done twice: alone, then while ``--hostile`` clients run (measured once
-the non-readers' one burst each is over and ``--settle-s`` later), in four kinds
-taking turns: *non-readers* (a 4 KiB receive buffer, pipelining valid lines and never
-reading an ack), *slowloris* (one byte of a line every 0.5 s), *poisoners* (a window of
-lines with a lone surrogate ``"\\udc80"`` every 0.1 s, resent forever), and
-*handshake-only* (connect and say nothing: no ClientHello under TLS, no line in plain).
-Each reconnects when KONSENS closes it. After they leave, the connections the KONSENS
-process holds on its port (its slots, counted from /proc) must come back to the count
-before, and its RSS is reported before, after and in between; a last good run checks it
-serves as before. All traffic is to 127.0.0.1; every client and
-every wait is bounded (``--max-s``).
+The good run is done twice: alone, then while ``--hostile`` clients run (in a process of
+their own, at ``--hostile-nice``, 0 by default), measured once the non-readers' one burst
+each is over (a non-reader's sends made no progress for 3 s: KONSENS stopped reading it)
+and ``--settle-s`` later. Four kinds take turns: *non-readers* (a 4 KiB receive buffer,
+pipelining valid lines and never reading an ack), *slowloris* (one byte of a line every
+0.5 s), *poisoners* (a window of lines with a lone surrogate ``"\\udc80"`` every 0.1 s,
+resent forever), and *handshake-only* (connect and say nothing: no ClientHello under TLS,
+no line in plain). Each reconnects at once when KONSENS closes it, and 0.2 s after a
+connection refused at accept. Reported per kind: connections made in all, made while the
+good clients were measured, and open when that began.
+
+Addresses: the good clients connect from 127.0.0.1, hostile client i from 127.0.0.(2+i)
+(Linux routes all of 127/8 to lo), as attackers in a building come from other hosts than
+the sensor nodes: KONSENS' hold-off is per address. An attacker behind the same NAT as a
+node would hold that node off too; the node's outbox keeps its scans and resends them
+after the hold-off, so nothing is lost. On this machine the hostile process shares the
+two cores with KONSENS, nx-27017 and the good clients (in the field it is another host).
+
+After they leave, the connections the KONSENS process holds on its port (its slots,
+counted from /proc) must come back to the count before; its RSS is reported before,
+during, as the last of them closed, and after a last good run and ``--release-s`` (11 s:
+KONSENS gives freed heap back every ``release_memory_s``, 10 s). Every client and every
+wait is bounded (``--max-s``).
 
     python bench/konsens_hostile.py [--agents 4] [--messages 300] [--hostile 50] [--json]
 

@@ -22,7 +22,13 @@ worker threads). docs/konsens-protocol.md describes the behaviour; in short:
   ``flood_window`` replies, one without a valid (with tokens: authorized) message within
   ``auth_grace_s`` of accept, a line not finished within ``line_timeout_s`` (slowloris),
   no non-blank line for ``idle_timeout_s``, or not reading its acks for as long. Every
-  way out of a connection frees its slot (a stalled ack writer aborts the socket).
+  way out of a connection frees its slot (a stalled ack writer aborts the socket) and
+  its pending bytes (a job whose connection ended before the batch is not written);
+* held off (``holdoff_s`` > 0): the address of a connection cut as above, or whose TLS
+  handshake failed, is refused at accept, before any TLS work, for a hold-off doubling
+  per repeat up to ``holdoff_max_s`` (:class:`HoldOff`, at most ``holdoff_peers``);
+* memory back: every ``release_memory_s`` after connections or batches ended, the C
+  heap's free pages go back to the OS (``malloc_trim``).
 """
 
 from __future__ import annotations
