@@ -380,6 +380,9 @@ def run(args: Any, uri: str) -> dict[str, Any]:
         "hostile_messages_per_s": round(under["messages_per_s"], 1),
         "hostile_ack_p99_ms": round(under["ack_p99_ms"], 1),
         "ratio": round(under["messages_per_s"] / alone["messages_per_s"], 3),
+        # the same against the good run right after they left (seconds later, where
+        # "alone" is a burst's length earlier: on a shared machine the load drifts)
+        "ratio_to_after": round(under["messages_per_s"] / again["messages_per_s"], 3),
         "alone_konsens_cpu_s": round(alone["konsens_cpu_s"], 2),  # during the good run
         "hostile_konsens_cpu_s": round(under["konsens_cpu_s"], 2),
         "hostile_process_cpu_s": round(under["hostile_cpu_s"], 2),
@@ -472,7 +475,10 @@ def main() -> None:
         f"{r['alone_ack_p99_ms']:.1f} ms\nwith {args.hostile} hostile: "
         f"{r['hostile_messages_per_s']:,.0f} messages/s, ack p99 {r['hostile_ack_p99_ms']:.1f} ms"
         f"\nratio {r['ratio']:.3f} (target >= 0.8); after they left: "
-        f"{r['after_messages_per_s']:,.0f} messages/s\nhostile connections made: "
+        f"{r['after_messages_per_s']:,.0f} messages/s (ratio to it {r['ratio_to_after']:.3f})"
+        f"\nKONSENS CPU during the good run alone / under attack: {r['alone_konsens_cpu_s']}"
+        f" / {r['hostile_konsens_cpu_s']} s; hostile process {r['hostile_process_cpu_s']} s"
+        f"\nhostile connections made: "
         f"{r['hostile_connections']}, of them in the measured window: "
         f"{r['hostile_connections_in_window']}; open at its start: "
         f"{r['hostile_open_at_window_start']}\n"
