@@ -354,7 +354,10 @@ class HoldOff:
         prev = self._peers.get(addr)
         if prev is not None and now < prev[0]:
             return 0.0
-        length = self.first_s if prev is None else min(2 * prev[1], self.max_s)
+        if prev is None or now >= prev[0] + self.max_s:  # new, or behaved for max_s
+            length = self.first_s
+        else:
+            length = min(2 * prev[1], self.max_s)
         self._peers.pop(addr, None)
         self._peers[addr] = (now + length, length)
         while len(self._peers) > self.max_peers:

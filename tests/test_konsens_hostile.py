@@ -40,7 +40,7 @@ from bench.livesim import free_port
 from haskond.mapstore import build_radio_map
 from sensdug.apstore import load_observations
 from sensdug.config import KonsensConfig
-from sensdug.konsens import KonsensInThread, _put
+from sensdug.konsens import HoldOff, KonsensInThread, _put
 from sensdug.protocol import decode_line
 from sensdug.store import COLLECTIONS, Store, document_id, pending_bytes, to_document
 
@@ -360,6 +360,23 @@ def test_a_failed_tls_handshake_holds_its_address_off_before_tls(
         assert k.stats.refused_holdoff == 1 and k.stats.cut_handshake == 1
         c = LineClient(k.port, client_context(cert))  # another address: a full handshake
         assert c.exchange(wifi_doc("tls")) == {"ack": "tls", "ok": True}
+
+
+def test_holdoff_doubles_per_repeat_up_to_its_maximum_and_forgets() -> None:
+    h = HoldOff(first_s=1.0, max_s=8.0, max_peers=16)  # times: the caller's, in s
+    assert h.held("a", 0.0) == 0.0
+    assert h.strike("a", 0.0) == 1.0 and h.held("a", 0.5) == 0.5 and h.held("b", 0.5) == 0
+    assert h.strike("a", 0.5) == 0.0  # while held off: unchanged
+    assert [h.strike("a", t) for t in (2.0, 5.0, 10.0, 19.0, 28.0)] == [2.0, 4.0, 8.0, 8.0, 8.0]
+    assert h.held("a", 36.0) == 0.0
+    assert h.strike("b", 30.0) == 1.0  # "a" (until 36) is in front of "b": kept for now
+    assert h.strike("a", 44.0) == 1.0  # behaved for max_s after its hold-off: anew
+    assert h.held("b", 100.0) == 0.0 and len(h) == 0  # both forgotten
+    for t in (0.0, 2.0, 5.0, 10.0):  # "x" up to 8 s (until 18), then "a" once behind it
+        h.strike("x", 200 + t)
+    assert h.strike("a", 211.0) == 1.0
+    assert h.strike("a", 220.5) == 1.0  # over 8 s after its hold-off, though still listed
+    assert HoldOff(0.0, 60.0, 16).strike("a", 0.0) == 0.0  # off
 
 
 def test_the_holdoff_table_is_bounded(mongo_server: MongoServer, mongo_db: str) -> None:
