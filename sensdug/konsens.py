@@ -535,7 +535,7 @@ class Konsens:
             held_s = self.holdoff.held(_address(peer), loop.time())
             if held_s > 0:  # cheap: no TLS handshake, no task; logged when it was struck
                 self.stats.refused_holdoff += 1
-                self._refuse(conn, f"held off for {held_s:.0f} s after abuse")
+                self._refuse(conn, f"held off for {held_s:.1f} s after abuse")
                 continue
             if self.stats.active >= self.cfg.max_connections:
                 self.stats.refused_limit += 1
