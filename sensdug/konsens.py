@@ -22,7 +22,13 @@ worker threads). docs/konsens-protocol.md describes the behaviour; in short:
   ``flood_window`` replies, one without a valid (with tokens: authorized) message within
   ``auth_grace_s`` of accept, a line not finished within ``line_timeout_s`` (slowloris),
   no non-blank line for ``idle_timeout_s``, or not reading its acks for as long. Every
-  way out of a connection frees its slot (a stalled ack writer aborts the socket).
+  way out of a connection frees its slot (a stalled ack writer aborts the socket) and
+  its pending bytes (a job whose connection ended before the batch is not written);
+* held off (``holdoff_s`` > 0): the address of a connection cut as above, or whose TLS
+  handshake failed, is refused at accept, before any TLS work, for a hold-off doubling
+  per repeat up to ``holdoff_max_s`` (:class:`HoldOff`, at most ``holdoff_peers``);
+* memory back: every ``release_memory_s`` after connections or batches ended, the C
+  heap's free pages go back to the OS (``malloc_trim``).
 """
 
 from __future__ import annotations
@@ -30,6 +36,8 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import ctypes
+import functools
 import hmac
 import logging
 import socket
@@ -64,11 +72,16 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 READ_CHUNK = 65536
-WRITE_BUFFER_BYTES = 65536  # unsent acks of one connection before the writer waits
+WRITE_BUFFER_BYTES = 8192  # unsent acks of one connection before the writer waits
 # The kernel's send buffer of a connection (Linux doubles it): acks are small, and without
 # a cap autotuning lets a client that never reads pin megabytes and make KONSENS answer
 # tens of thousands of lines before back-pressure reaches it.
-SEND_BUFFER_BYTES = 65536
+SEND_BUFFER_BYTES = 8192
+# The kernel's receive buffer of a connection (Linux doubles it): what a client can push
+# ahead of KONSENS reading it. Autotuned it grows to megabytes per connection (256 of
+# them: a gigabyte of kernel memory), and a non-reader's lines in it are decoded long
+# after it stopped sending; 64 KiB still holds a window of sensdug's lines in flight.
+RECEIVE_BUFFER_BYTES = 65536
 
 
 @dataclass(slots=True)
@@ -83,6 +96,7 @@ class KonsensStats:
     lines: int = 0  # non-blank lines read
     stored: int = 0  # documents inserted
     duplicates: int = 0  # acknowledged ok, already stored
+    abandoned: int = 0  # not written: their connection ended before the batch (resent)
     batches: int = 0  # insert_many calls that returned
     clock_skew: int = 0  # stored with clock_skew_s: the node's clock was ahead of ours
     clock_unset: int = 0  # stored with clock_unset: the node's clock was never set
@@ -93,7 +107,10 @@ class KonsensStats:
     cut_unread: int = 0  # did not read its acks for idle_timeout_s
     cut_grace: int = 0  # no valid (authorized) message within auth_grace_s
     cut_handshake: int = 0  # TLS handshake failed or timed out
+    holdoffs: int = 0  # an address held off after one of the cuts above
+    refused_holdoff: int = 0  # closed at accept (before TLS): its address is held off
     db_outages: int = 0  # transitions MongoDB up -> down
+    memory_releases: int = 0  # free heap given back to the OS (release_memory_s)
 
     def count_error(self, code: str) -> None:
         """One more error ack with ``code``."""
@@ -120,6 +137,9 @@ class _Job:
     tech: str
     cost: int  # estimated bytes held until the job is answered (store.pending_bytes)
     future: asyncio.Future[Ack]
+
+
+_GONE = Ack(None, False, "gone", "the connection ended before the ack")  # never sent
 
 
 class _Batcher:
@@ -182,56 +202,76 @@ class _Batcher:
         return fut
 
     def _answer(self, job: _Job, ack: Ack) -> None:
-        """Resolve ``job`` with ``ack`` (once) and release its bytes."""
+        """Resolve ``job`` with ``ack`` (once) and release its bytes, also when its future
+        was cancelled (its connection ended before the ack: nobody will read it)."""
+        self.pending_bytes -= job.cost
+        job.cost = 0
         if job.future.done():
             return
-        self.pending_bytes -= job.cost
         if not ack.ok:
             self._stats.count_error(ack.error or "")
         job.future.set_result(ack)
 
     async def _writer(self) -> None:
-        loop = asyncio.get_running_loop()
         while True:
             if not self._pending:
                 self._wake.clear()
                 await self._wake.wait()
                 continue
-            batch = [
-                self._pending.popleft() for _ in range(min(len(self._pending), self._cfg.batch_max))
-            ]
-            if not self._db_up.is_set():
-                self._fail(batch, "db_unavailable", "MongoDB is unreachable")
+            # no local keeps a batch: its documents are freed once answered, not held by
+            # an idle writer until the next batch
+            await self._write(self._take())
+
+    def _take(self) -> list[_Job]:
+        """The next batch (at most ``batch_max``), without the jobs whose connection ended
+        before their ack (the node resends them: nothing to write)."""
+        batch = []
+        while self._pending and len(batch) < self._cfg.batch_max:
+            job = self._pending.popleft()
+            if job.future.cancelled():
+                self._stats.abandoned += 1
+                self._answer(job, _GONE)
+            else:
+                batch.append(job)
+        return batch
+
+    async def _write(self, batch: list[_Job]) -> None:
+        """Insert ``batch`` (one ``insert_many`` per tech) and answer each job."""
+        if not batch:
+            return
+        if not self._db_up.is_set():
+            self._fail(batch, "db_unavailable", "MongoDB is unreachable")
+            return
+        loop = asyncio.get_running_loop()
+        by_tech: dict[str, list[_Job]] = {}
+        for job in batch:
+            by_tech.setdefault(job.tech, []).append(job)
+        for tech, jobs in by_tech.items():
+            try:
+                res = await loop.run_in_executor(
+                    self._pool, self._store.insert, tech, [j.doc for j in jobs]
+                )
+            except StoreUnavailable as err:
+                self._down(str(err))
+                self._fail(jobs, "db_unavailable", "MongoDB write failed; resend later")
                 continue
-            by_tech: dict[str, list[_Job]] = {}
-            for job in batch:
-                by_tech.setdefault(job.tech, []).append(job)
-            for tech, jobs in by_tech.items():
-                try:
-                    res = await loop.run_in_executor(
-                        self._pool, self._store.insert, tech, [j.doc for j in jobs]
-                    )
-                except StoreUnavailable as err:
-                    self._down(str(err))
-                    self._fail(jobs, "db_unavailable", "MongoDB write failed; resend later")
-                    continue
-                except Exception:  # a bug must not stop the writer and strand the acks
-                    log.exception("insert of %d documents failed unexpectedly", len(jobs))
-                    self._fail(jobs, "db_unavailable", "write failed; resend later")
-                    continue
-                self._stats.batches += 1
-                self._stats.stored += res.inserted
-                self._stats.duplicates += res.duplicates
-                failed, unstorable = set(res.failed), set(res.unstorable)
-                for i, job in enumerate(jobs):
-                    if i in unstorable:
-                        detail = "MongoDB cannot hold this document (not BSON)"
-                        self._answer(job, Ack(job.msg_id, False, "invalid", detail))
-                    elif i in failed:
-                        detail = "MongoDB refused the document"
-                        self._answer(job, Ack(job.msg_id, False, "db_unavailable", detail))
-                    else:
-                        self._answer(job, Ack(job.msg_id, True))
+            except Exception:  # a bug must not stop the writer and strand the acks
+                log.exception("insert of %d documents failed unexpectedly", len(jobs))
+                self._fail(jobs, "db_unavailable", "write failed; resend later")
+                continue
+            self._stats.batches += 1
+            self._stats.stored += res.inserted
+            self._stats.duplicates += res.duplicates
+            failed, unstorable = set(res.failed), set(res.unstorable)
+            for i, job in enumerate(jobs):
+                if i in unstorable:
+                    detail = "MongoDB cannot hold this document (not BSON)"
+                    self._answer(job, Ack(job.msg_id, False, "invalid", detail))
+                elif i in failed:
+                    detail = "MongoDB refused the document"
+                    self._answer(job, Ack(job.msg_id, False, "db_unavailable", detail))
+                else:
+                    self._answer(job, Ack(job.msg_id, True))
 
     def _fail(self, jobs: list[_Job], code: str, detail: str) -> None:
         for job in jobs:
@@ -287,6 +327,83 @@ class _Batcher:
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
+class HoldOff:
+    """Peer addresses refused at accept after abuse (times are the caller's monotonic s).
+
+    :meth:`strike` holds an address off for ``first_s``, doubled at each strike up to
+    ``max_s`` while it is remembered; an address is forgotten ``max_s`` after its hold-off
+    ended (it starts again at ``first_s``). A strike while held off changes nothing (its
+    other connections were accepted before). At most ``max_peers`` addresses are kept: the
+    least recently struck is forgotten first, so the table is bounded whatever the number
+    of addresses an attacker has. ``first_s`` = 0: never holds off."""
+
+    def __init__(self, first_s: float, max_s: float, max_peers: int) -> None:
+        self.first_s, self.max_s, self.max_peers = first_s, max_s, max_peers
+        self._peers: collections.OrderedDict[str, tuple[float, float]] = (
+            collections.OrderedDict()
+        )  # address -> (held off until, length of that hold-off s), oldest strike first
+
+    def __len__(self) -> int:
+        return len(self._peers)
+
+    def strike(self, addr: str, now: float) -> float:
+        """Hold ``addr`` off from ``now``; the new hold-off's length, s (0: none new)."""
+        if self.first_s <= 0:
+            return 0.0
+        self._forget(now)
+        prev = self._peers.get(addr)
+        if prev is not None and now < prev[0]:
+            return 0.0
+        if prev is None or now >= prev[0] + self.max_s:  # new, or behaved for max_s
+            length = self.first_s
+        else:
+            length = min(2 * prev[1], self.max_s)
+        self._peers.pop(addr, None)
+        self._peers[addr] = (now + length, length)
+        while len(self._peers) > self.max_peers:
+            self._peers.popitem(last=False)
+        return length
+
+    def held(self, addr: str, now: float) -> float:
+        """How long ``addr`` is still held off at ``now``, s (0: accept it)."""
+        self._forget(now)
+        prev = self._peers.get(addr)
+        return max(0.0, prev[0] - now) if prev is not None else 0.0
+
+    def _forget(self, now: float) -> None:
+        """Forget, oldest strike first, the addresses whose hold-off ended ``max_s`` ago
+        (amortised O(1); one struck later but forgotten sooner waits for those before)."""
+        peers = self._peers
+        while peers:
+            addr, (until, _) = next(iter(peers.items()))
+            if now < until + self.max_s:
+                return
+            del peers[addr]
+
+
+@functools.cache
+def _malloc_trim() -> Callable[[int], int] | None:
+    """glibc's ``malloc_trim``, None where the C library has none (musl, macOS)."""
+    try:
+        return ctypes.CDLL(None).malloc_trim  # type: ignore[no-any-return]
+    except (OSError, AttributeError):
+        return None
+
+
+def _trim_heap() -> bool:
+    """Give the C heap's free pages back to the OS; False where that is not possible."""
+    trim = _malloc_trim()
+    if trim is None:
+        return False
+    trim(0)
+    return True
+
+
+def _address(peer: object) -> str:
+    """The host part of an accepted socket's peer (``(host, port, ...)``)."""
+    return str(peer[0]) if isinstance(peer, tuple) and peer else str(peer)
+
+
 _Reply = asyncio.Future[Ack] | Ack | None  # None: the last item, close after it
 
 
@@ -307,11 +424,12 @@ class Konsens:
         self._store = store or Store(cfg.mongo, cfg.db, timeout_s=cfg.db_timeout_s)
         self._clock = clock
         self._listeners: list[socket.socket] = []
-        self._acceptors: list[asyncio.Task[None]] = []
+        self._acceptors: list[asyncio.Task[None]] = []  # and the memory release task
         self._batcher: _Batcher | None = None
         self._conns: set[asyncio.Task[Any]] = set()
         self._writers: set[asyncio.StreamWriter] = set()
         self._ssl: ssl.SSLContext | None = None
+        self.holdoff = HoldOff(cfg.holdoff_s, cfg.holdoff_max_s, cfg.holdoff_peers)
         self.port = 0
 
     @property
@@ -347,6 +465,8 @@ class Konsens:
         self._batcher.start()
         loop = asyncio.get_running_loop()
         self._acceptors = [loop.create_task(self._accept(sock)) for sock in self._listeners]
+        if self.cfg.release_memory_s > 0:  # cancelled with the acceptors
+            self._acceptors.append(loop.create_task(self._release_memory()))
         self.port = int(self._listeners[0].getsockname()[1])
         log.info(
             "KONSENS listening on %s:%d (%s, auth %s), MongoDB %s db %s",
@@ -386,6 +506,19 @@ class Konsens:
         self._store.close()
         log.info("KONSENS stopped: %s", self.stats)
 
+    async def _release_memory(self) -> None:
+        """Every ``release_memory_s``, when connections or batches ended since the last
+        time, give the C heap's free pages back to the OS (:func:`_trim_heap`): what a burst
+        of connections allocated (TLS buffers, decoded documents, BSON of batches in the
+        writer threads) is freed at its end, but glibc keeps the pages; ~1 ms a call."""
+        seen = (-1, -1)
+        while True:
+            await asyncio.sleep(self.cfg.release_memory_s)
+            now = (self.stats.connections - self.stats.active, self.stats.batches)
+            if now != seen and _trim_heap():
+                self.stats.memory_releases += 1
+            seen = now
+
     # ------------------------------------------------------------------ connections
 
     async def _accept(self, listener: socket.socket) -> None:
@@ -399,6 +532,11 @@ class Konsens:
                 log.warning("accept failed: %s", err)
                 await asyncio.sleep(0.1)
                 continue
+            held_s = self.holdoff.held(_address(peer), loop.time())
+            if held_s > 0:  # cheap: no TLS handshake, no task; logged when it was struck
+                self.stats.refused_holdoff += 1
+                self._refuse(conn, f"held off for {held_s:.1f} s after abuse")
+                continue
             if self.stats.active >= self.cfg.max_connections:
                 self.stats.refused_limit += 1
                 log.warning(
@@ -406,16 +544,30 @@ class Konsens:
                     peer,
                     self.cfg.max_connections,
                 )
-                if self._ssl is None:  # a TLS client could not read a plain-text answer
-                    with contextlib.suppress(OSError):  # a fresh socket: the send fits
-                        conn.send(encode_ack(Ack(None, False, "busy", "connection limit reached")))
-                conn.close()
+                self._refuse(conn, "connection limit reached")
                 continue
             self.stats.connections += 1
             self.stats.active += 1
             task = loop.create_task(self._connection(conn, peer, loop.time()))
             self._conns.add(task)
             task.add_done_callback(self._conns.discard)
+
+    def _refuse(self, conn: socket.socket, detail: str) -> None:
+        """Close a just accepted ``conn``; on plain TCP after one ``busy`` ack (resend
+        later) saying ``detail`` (a TLS client could not read a plain-text answer)."""
+        if self._ssl is None:
+            with contextlib.suppress(OSError):  # a fresh socket: the send fits
+                conn.send(encode_ack(Ack(None, False, "busy", detail)))
+        conn.close()
+
+    def _strike(self, peer: object) -> None:
+        """``peer``'s connection was cut for abuse: hold its address off (logged once per
+        hold-off: refusals meanwhile are only counted)."""
+        addr = _address(peer)
+        held_s = self.holdoff.strike(addr, asyncio.get_running_loop().time())
+        if held_s > 0:
+            self.stats.holdoffs += 1
+            log.info("holding off %s for %g s: its connections are refused at accept", addr, held_s)
 
     async def _connection(self, conn: socket.socket, peer: object, accepted: float) -> None:
         writer: asyncio.StreamWriter | None = None
@@ -427,6 +579,7 @@ class Konsens:
             if streams is None:
                 return
             reader, writer = streams
+            writer.transport.set_write_buffer_limits(WRITE_BUFFER_BYTES)
             self._writers.add(writer)
             await self._serve(reader, writer, peer, accepted)
         except (ConnectionError, ssl.SSLError, OSError) as err:
@@ -475,6 +628,7 @@ class Konsens:
         except (ssl.SSLError, OSError, TimeoutError) as err:  # ConnectionError is an OSError
             self.stats.cut_handshake += 1
             log.info("TLS handshake with %s failed: %s", peer, err or type(err).__name__)
+            self._strike(peer)
             conn.close()
             return None
         finally:
@@ -537,6 +691,7 @@ class Konsens:
                         return  # the ack writer gave up (it aborted the socket)
                     if n_errors >= cfg.flood_errors:
                         self.stats.cut_flood += 1
+                        self._strike(peer)
                         log.warning(
                             "cut off %s: %d errors in its last %d lines",
                             peer,
@@ -553,7 +708,9 @@ class Konsens:
                 await replier  # also retrieves a write error that ended it
 
     def _cut(self, why: str, peer: object) -> None:
-        """Count and log the end of a connection by one of its deadlines."""
+        """Count and log the end of a connection by one of its deadlines; its address is
+        held off."""
+        self._strike(peer)
         if why == "grace":
             self.stats.cut_grace += 1
             log.info(
@@ -624,6 +781,7 @@ class Konsens:
                     await asyncio.wait_for(writer.drain(), self.cfg.idle_timeout_s)
                 except TimeoutError:
                     self.stats.cut_unread += 1
+                    self._strike(peer)
                     log.warning(
                         "cut off %s: it did not read its acks for %g s",
                         peer,
@@ -661,6 +819,8 @@ async def _listen(host: str, port: int) -> list[socket.socket]:
             sock = socket.socket(family, kind, proto)
             socks.append(sock)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            # inherited by accepted sockets (before listen: the window scale follows it)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
             if family == socket.AF_INET6:
                 sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
             if port == 0 and socks[0] is not sock:  # port 0: the first one's, everywhere

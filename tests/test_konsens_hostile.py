@@ -9,13 +9,17 @@ generous safety-net timeouts; nothing asserts on elapsed time.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import gc
 import json
 import os
 import socket
+import struct
 import subprocess
 import sys
 import threading
 import time
+import tracemalloc
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +40,7 @@ from bench.livesim import free_port
 from haskond.mapstore import build_radio_map
 from sensdug.apstore import load_observations
 from sensdug.config import KonsensConfig
-from sensdug.konsens import KonsensInThread, _put
+from sensdug.konsens import HoldOff, KonsensInThread, _put
 from sensdug.protocol import decode_line
 from sensdug.store import COLLECTIONS, Store, document_id, pending_bytes, to_document
 
@@ -123,6 +127,32 @@ def test_clients_that_never_read_their_acks_free_their_slots(
         for h in hostile:
             h.close()
         k.stop()
+
+
+@pytest.mark.parametrize("tls", [False, True])
+def test_a_client_that_never_reads_gets_few_lines_answered(
+    mongo_server: MongoServer, mongo_db: str, tmp_path: Path, tls: bool
+) -> None:
+    # what KONSENS decodes for a client that never reads is bounded by the acks its
+    # buffers hold (8 KiB unsent, an 8 KiB send buffer) and its 64 KiB receive buffer:
+    # with autotuned buffers one such client cost 7,722 (plain) / 15,484 (TLS) lines
+    over: dict[str, Any] = {}
+    if tls:
+        cert, key = make_cert(tmp_path)
+        over = {"tls_cert": str(cert), "tls_key": str(key)}
+    with KonsensInThread(konsens_config(mongo_server, mongo_db, **over)) as k:
+        s = socket.socket()
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        s.connect(("127.0.0.1", k.port))
+        if tls:
+            s = client_context(cert).wrap_socket(s, server_hostname="localhost")
+        s.settimeout(5.0)  # a send blocked this long: KONSENS stopped reading this socket
+        lines = b"".join(as_line(wifi_doc(f"m{i}", n=30)) for i in range(100))
+        with s, contextlib.suppress(OSError):
+            while True:
+                s.sendall(lines)
+            # no line of it read now, none answered
+        assert 0 < k.stats.lines <= 3000
 
 
 def test_a_reply_put_never_waits_for_an_ack_writer_that_ended() -> None:
@@ -251,6 +281,116 @@ def test_tls_handshake_within_the_grace_period(
         finally:
             s.close()
         wait_for(lambda: k.stats.cut_handshake == 1, what="the handshake counted as cut")
+
+
+# --------------------------------------------------------------------------- hold-off
+
+
+def from_addr(port: int, host: str) -> socket.socket:
+    """A TCP connection to KONSENS from the loopback address ``host`` (Linux routes all of
+    127/8 to lo: each address stands for another host)."""
+    return socket.create_connection(("127.0.0.1", port), WAIT_S, source_address=(host, 0))
+
+
+def flood(port: int, host: str, n: int = 32) -> list[bytes]:
+    """``n`` bad lines from ``host`` (a flood cut at the defaults): its acks up to EOF."""
+    with from_addr(port, host) as s, s.makefile("rb") as f:
+        s.sendall(b"{\n" * n)
+        return list(iter(f.readline, b""))
+
+
+def refused_at_accept(port: int, host: str) -> bool:
+    """A new connection from ``host`` that sends a valid line is closed without reading it
+    (True: at most one ``busy`` ack, then EOF or a reset as the line was unread), or the
+    line is stored (False)."""
+    with from_addr(port, host) as s, s.makefile("rb") as f:
+        try:
+            s.sendall(as_line(wifi_doc(f"probe-{host}", node="probe")))
+            first = f.readline()
+            if first and json.loads(first)["ok"]:
+                return False
+            assert not first or b"held off" in first, first
+            assert f.readline() == b""
+        except ConnectionResetError:  # closed with our line unread
+            pass
+        return True
+
+
+def test_a_flood_cut_address_is_refused_at_accept_during_its_holdoff(
+    mongo_server: MongoServer, mongo_db: str
+) -> None:
+    cfg = konsens_config(mongo_server, mongo_db, holdoff_s=0.5, holdoff_max_s=2.0)
+    with KonsensInThread(cfg) as k:
+        good = LineClient(k.port)  # 127.0.0.1: another host than the flooder
+        assert len(flood(k.port, "127.0.0.2")) == 32 and k.stats.cut_flood == 1
+        assert k.stats.holdoffs == 1
+        assert refused_at_accept(k.port, "127.0.0.2")
+        assert k.stats.refused_holdoff == 1 and k.stats.connections == 2  # never served
+        assert good.exchange(wifi_doc("g1")) == {"ack": "g1", "ok": True}  # open: served
+        assert LineClient(k.port).exchange(wifi_doc("g2")) == {"ack": "g2", "ok": True}  # new
+        wait_for(lambda: not refused_at_accept(k.port, "127.0.0.2"), what="the hold-off to end")
+        assert len(flood(k.port, "127.0.0.2")) == 32  # served again, and cut again
+        assert k.stats.holdoffs == 2 and refused_at_accept(k.port, "127.0.0.2")
+
+
+def test_holdoff_zero_never_refuses(mongo_server: MongoServer, mongo_db: str) -> None:
+    cfg = konsens_config(mongo_server, mongo_db)
+    assert cfg.holdoff_s == 0  # the default: off (on loopback every client shares one address)
+    with KonsensInThread(cfg) as k:
+        for _ in range(3):
+            assert len(flood(k.port, "127.0.0.2")) == 32
+        assert k.stats.cut_flood == 3 and k.stats.holdoffs == k.stats.refused_holdoff == 0
+
+
+def test_a_failed_tls_handshake_holds_its_address_off_before_tls(
+    mongo_server: MongoServer, mongo_db: str, tmp_path: Path
+) -> None:
+    cert, key = make_cert(tmp_path)
+    cfg = konsens_config(mongo_server, mongo_db, tls_cert=str(cert), tls_key=str(key),
+                         holdoff_s=60.0, holdoff_max_s=60.0)  # fmt: skip
+    with KonsensInThread(cfg) as k:
+        with from_addr(k.port, "127.0.0.3") as s:
+            s.sendall(b"not a ClientHello\r\n\r\n")
+            with contextlib.suppress(ConnectionResetError):
+                while s.recv(4096):  # a TLS alert, then closed
+                    pass
+        wait_for(lambda: k.stats.cut_handshake == 1, what="the failed handshake")
+        with from_addr(k.port, "127.0.0.3") as s:
+            assert s.recv(1) == b""  # closed at accept: no handshake, no busy line under TLS
+        assert k.stats.refused_holdoff == 1 and k.stats.cut_handshake == 1
+        c = LineClient(k.port, client_context(cert))  # another address: a full handshake
+        assert c.exchange(wifi_doc("tls")) == {"ack": "tls", "ok": True}
+
+
+def test_holdoff_doubles_per_repeat_up_to_its_maximum_and_forgets() -> None:
+    h = HoldOff(first_s=1.0, max_s=8.0, max_peers=16)  # times: the caller's, in s
+    assert h.held("a", 0.0) == 0.0
+    assert h.strike("a", 0.0) == 1.0 and h.held("a", 0.5) == 0.5 and h.held("b", 0.5) == 0
+    assert h.strike("a", 0.5) == 0.0  # while held off: unchanged
+    assert [h.strike("a", t) for t in (2.0, 5.0, 10.0, 19.0, 28.0)] == [2.0, 4.0, 8.0, 8.0, 8.0]
+    assert h.held("a", 36.0) == 0.0
+    assert h.strike("b", 30.0) == 1.0  # "a" (until 36) is in front of "b": kept for now
+    assert h.strike("a", 44.0) == 1.0  # behaved for max_s after its hold-off: anew
+    assert h.held("b", 100.0) == 0.0 and len(h) == 0  # both forgotten
+    for t in (0.0, 2.0, 5.0, 10.0):  # "x" up to 8 s (until 18), then "a" once behind it
+        h.strike("x", 200 + t)
+    assert h.strike("a", 211.0) == 1.0
+    assert h.strike("a", 220.5) == 1.0  # over 8 s after its hold-off, though still listed
+    assert HoldOff(0.0, 60.0, 16).strike("a", 0.0) == 0.0  # off
+
+
+def test_the_holdoff_table_is_bounded(mongo_server: MongoServer, mongo_db: str) -> None:
+    cfg = konsens_config(mongo_server, mongo_db, holdoff_s=60.0, holdoff_max_s=60.0,
+                         holdoff_peers=4)  # fmt: skip
+    with KonsensInThread(cfg) as k:
+        assert k.server is not None
+        hosts = [f"127.0.0.{i}" for i in range(2, 12)]
+        for host in hosts:
+            assert len(flood(k.port, host)) == 32
+            assert len(k.server.holdoff) <= 4
+        assert k.stats.holdoffs == 10
+        assert all(refused_at_accept(k.port, h) for h in hosts[-4:])  # the newest 4 held
+        assert not refused_at_accept(k.port, hosts[0])  # the oldest forgotten: served
 
 
 # --------------------------------------------------------------------------- payloads
@@ -477,6 +617,90 @@ def test_pending_work_is_bounded_in_bytes(mongo_server: MongoServer, mongo_db: s
         assert c.exchange(wifi_doc("b1", n=30)) == {"ack": "b1", "ok": True}
 
 
+class GatedStore(Store):
+    """The real :class:`Store`, whose inserts wait until ``gate`` is set (a slow MongoDB:
+    the batch is in flight while a test does something to its connections)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.gate = threading.Event()
+        self.waiting = threading.Event()
+
+    def insert(self, tech: str, docs: Any) -> Any:
+        self.waiting.set()
+        self.gate.wait(WAIT_S)
+        return super().insert(tech, docs)
+
+
+def test_a_connection_reset_before_its_acks_releases_its_pending_bytes(
+    mongo_server: MongoServer, mongo_db: str
+) -> None:
+    lines = [as_line(wifi_doc(f"r{i}", node="rst", n=30)) for i in range(8)]
+    cost = sum(pending_bytes(decode_line(x), len(x)) for x in lines)
+    # room for one client's 8 lines and a little: bytes leaked by a reset one lock it up
+    cfg = konsens_config(mongo_server, mongo_db, max_pending_bytes=cost + cost // 2, writers=1)
+    store = GatedStore(cfg.mongo, cfg.db, timeout_s=cfg.db_timeout_s)
+    with KonsensInThread(cfg, store=store) as k:
+        assert k.server is not None
+        s = socket.create_connection(("127.0.0.1", k.port), WAIT_S)
+        s.sendall(b"".join(lines))
+        wait_for(lambda: k.stats.lines == 8 and store.waiting.is_set(), what="a batch in flight")
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        s.close()  # RST: the acks in flight have no reader any more
+        wait_for(lambda: k.stats.active == 0, what="the reset connection to end")
+        store.gate.set()
+        wait_for(lambda: k.server is not None and k.server.pending_bytes == 0,
+                 what="the reset connection's pending bytes to be released")  # fmt: skip
+        c = LineClient(k.port)
+        c.send(b"".join(as_line(wifi_doc(f"g{i}", node="good", n=30)) for i in range(8)))
+        assert all(a is not None and a["ok"] for a in c.acks(8))  # not "busy"
+
+
+def test_freed_memory_is_given_back_after_activity_only(
+    mongo_server: MongoServer, mongo_db: str
+) -> None:
+    cfg = konsens_config(mongo_server, mongo_db, release_memory_s=0.05)
+    with KonsensInThread(cfg) as k:
+        for i in range(3):
+            c = LineClient(k.port)
+            assert c.exchange(wifi_doc(f"x{i}")) == {"ack": f"x{i}", "ok": True}
+            c.close()
+        wait_for(lambda: k.stats.active == 0 and k.stats.memory_releases >= 1,
+                 what="the heap to be trimmed after the connections ended")  # fmt: skip
+        time.sleep(0.5)  # ten periods without a connection or a batch ending
+        idle = k.stats.memory_releases
+        time.sleep(0.5)
+        assert k.stats.memory_releases == idle  # nothing ended: nothing to give back
+    with KonsensInThread(konsens_config(mongo_server, mongo_db, release_memory_s=0)) as k:
+        assert LineClient(k.port).exchange(wifi_doc("y")) == {"ack": "y", "ok": True}
+        time.sleep(0.2)
+        assert k.stats.memory_releases == 0  # off
+
+
+def test_an_idle_writer_does_not_hold_its_last_batch(
+    mongo_server: MongoServer, mongo_db: str
+) -> None:
+    cfg = konsens_config(mongo_server, mongo_db, writers=1, max_inflight_per_connection=500)
+    store = GatedStore(cfg.mongo, cfg.db, timeout_s=cfg.db_timeout_s)
+    tracemalloc.start()
+    try:
+        with KonsensInThread(cfg, store=store) as k:
+            c = LineClient(k.port)
+            gc.collect()
+            before = tracemalloc.get_traced_memory()[0]
+            c.send(b"".join(as_line(wifi_doc(f"h{i}", n=30)) for i in range(500)))
+            wait_for(lambda: k.stats.lines == 500, what="500 lines queued behind the gate")
+            store.gate.set()  # the writer's last batch: about 499 documents (~7 MB)
+            assert all(a is not None and a["ok"] for a in c.acks(500))
+            wait_for(lambda: k.server is not None and k.server.pending_bytes == 0,
+                     what="every job answered")  # fmt: skip
+            gc.collect()
+            grown = tracemalloc.get_traced_memory()[0] - before
+            assert grown < 2_000_000, f"{grown} B still held after the batch was answered"
+    finally:
+        tracemalloc.stop()
+
+
 def test_writes_are_journaled_by_default(mongo_server: MongoServer, mongo_db: str) -> None:
     store = Store(mongo_server.uri, mongo_db)
     try:
@@ -517,11 +741,14 @@ def test_hostile_benchmark_runs_small() -> None:
     root = Path(__file__).resolve().parent.parent
     r = subprocess.run(
         [sys.executable, str(root / "bench" / "konsens_hostile.py"), "--agents", "1",
-         "--messages", "10", "--hostile", "4", "--settle-s", "0.2", "--plain", "--json"],
+         "--messages", "10", "--hostile", "4", "--settle-s", "0.2", "--release-s", "0",
+         "--plain", "--json"],
         capture_output=True, text=True, timeout=300, env={**os.environ, "MONGODB_URI": ""},
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["hostile"] == 4 and out["alone_messages_per_s"] > 0 and out["ratio"] > 0
     assert all(n >= 1 for n in out["hostile_connections"].values())
+    assert set(out["hostile_connections_in_window"]) == set(out["hostile_connections"])
+    assert out["holdoff_s"] == 1.0 and out["rss_mb_after"] > 0
     assert out["slots_back_to_baseline"] is True
