@@ -11,6 +11,7 @@ systemd/sensdug.toml.
 
 from __future__ import annotations
 
+import ipaddress
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -32,6 +33,20 @@ __all__ = [
 ]
 
 
+DEFAULT_NETWORK_HOLDOFF_S = 1.0
+"""``holdoff_s`` when absent and KONSENS listens on the network."""
+
+
+def _is_loopback(host: str) -> bool:
+    """Whether ``host`` (a name or an address) is this machine only."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a name: assume the network
+
+
 @dataclass(frozen=True, slots=True)
 class KonsensConfig:
     """``konsens serve`` settings (units in the names; see systemd/konsens.toml)."""
@@ -47,8 +62,10 @@ class KonsensConfig:
     idle_timeout_s: float = 900.0  # no non-blank line for this long: closed
     flood_window: int = 64  # of the last this many replies ...
     flood_errors: int = 32  # ... this many errors cut the connection off
-    holdoff_s: float = 0.0  # > 0: an address cut off for abuse is refused at accept this
-    holdoff_max_s: float = 60.0  # long, doubling per repeat up to this (0: off; see toml)
+    holdoff_s: float | None = None  # > 0: an address cut off for abuse is refused at accept
+    # this long, doubling per repeat up to holdoff_max_s; 0: off; absent: 1 s when `listen`
+    # is on the network, off on loopback (where every local client is 127.0.0.1)
+    holdoff_max_s: float = 60.0
     holdoff_peers: int = 4096  # addresses held off or remembered at most (oldest forgotten)
     release_memory_s: float = 10.0  # after activity, freed heap goes back to the OS (0: off)
     max_pending: int = 20_000  # messages waiting for MongoDB; beyond: "busy"
@@ -62,6 +79,15 @@ class KonsensConfig:
     tls_cert: str | None = None  # PEM certificate chain: TLS when set (with tls_key)
     tls_key: str | None = None
     tokens: Mapping[str, str] = field(default_factory=dict)  # node -> token; empty = no auth
+
+    @property
+    def first_holdoff_s(self) -> float:
+        """The hold-off in effect, s: ``holdoff_s``, or when absent 1 s on a network
+        ``listen`` and 0 (off) on a loopback one."""
+        if self.holdoff_s is not None:
+            return self.holdoff_s
+        host, _ = parse_host_port(self.listen, "konsens.listen", any_port=True)
+        return 0.0 if _is_loopback(host) else DEFAULT_NETWORK_HOLDOFF_S
 
     def __post_init__(self) -> None:
         parse_host_port(self.listen, "konsens.listen", any_port=True)
@@ -82,12 +108,14 @@ class KonsensConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"konsens.{name}: must be > 0 seconds, not {v!r}")
-        if not (math.isfinite(self.holdoff_s) and self.holdoff_s >= 0):
+        if self.holdoff_s is not None and not (
+            math.isfinite(self.holdoff_s) and self.holdoff_s >= 0
+        ):
             raise ConfigError(f"konsens.holdoff_s: must be >= 0 seconds, not {self.holdoff_s!r}")
-        if not (math.isfinite(self.holdoff_max_s) and self.holdoff_max_s >= self.holdoff_s):
+        first = self.first_holdoff_s
+        if not (math.isfinite(self.holdoff_max_s) and self.holdoff_max_s >= first):
             raise ConfigError(
-                f"konsens.holdoff_max_s: must be >= holdoff_s ({self.holdoff_s}), not"
-                f" {self.holdoff_max_s!r}"
+                f"konsens.holdoff_max_s: must be >= holdoff_s ({first}), not {self.holdoff_max_s!r}"
             )
         if not (math.isfinite(self.release_memory_s) and self.release_memory_s >= 0):
             raise ConfigError(

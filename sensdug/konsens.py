@@ -24,9 +24,10 @@ worker threads). docs/konsens-protocol.md describes the behaviour; in short:
   no non-blank line for ``idle_timeout_s``, or not reading its acks for as long. Every
   way out of a connection frees its slot (a stalled ack writer aborts the socket) and
   its pending bytes (a job whose connection ended before the batch is not written);
-* held off (``holdoff_s`` > 0): the address of a connection cut as above, or whose TLS
-  handshake failed, is refused at accept, before any TLS work, for a hold-off doubling
-  per repeat up to ``holdoff_max_s`` (:class:`HoldOff`, at most ``holdoff_peers``);
+* held off (``holdoff_s`` > 0; by default 1 s on a network ``listen``): the address of a
+  connection cut as above, or whose TLS handshake failed, is refused at accept, before
+  any TLS work, for a hold-off doubling per repeat up to ``holdoff_max_s``
+  (:class:`HoldOff`, at most ``holdoff_peers``);
 * memory back: every ``release_memory_s`` after connections or batches ended, the C
   heap's free pages go back to the OS (``malloc_trim``).
 """
@@ -429,7 +430,7 @@ class Konsens:
         self._conns: set[asyncio.Task[Any]] = set()
         self._writers: set[asyncio.StreamWriter] = set()
         self._ssl: ssl.SSLContext | None = None
-        self.holdoff = HoldOff(cfg.holdoff_s, cfg.holdoff_max_s, cfg.holdoff_peers)
+        self.holdoff = HoldOff(cfg.first_holdoff_s, cfg.holdoff_max_s, cfg.holdoff_peers)
         self.port = 0
 
     @property

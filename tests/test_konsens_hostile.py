@@ -335,11 +335,25 @@ def test_a_flood_cut_address_is_refused_at_accept_during_its_holdoff(
 
 def test_holdoff_zero_never_refuses(mongo_server: MongoServer, mongo_db: str) -> None:
     cfg = konsens_config(mongo_server, mongo_db)
-    assert cfg.holdoff_s == 0  # the default: off (on loopback every client shares one address)
+    assert cfg.first_holdoff_s == 0  # the default on loopback: every client shares 127.0.0.1
     with KonsensInThread(cfg) as k:
         for _ in range(3):
             assert len(flood(k.port, "127.0.0.2")) == 32
         assert k.stats.cut_flood == 3 and k.stats.holdoffs == k.stats.refused_holdoff == 0
+
+
+def test_the_holdoff_is_on_by_default_when_listening_on_the_network() -> None:
+    from haskond.errors import ConfigError
+    from sensdug.config import KonsensConfig
+
+    assert KonsensConfig(listen="0.0.0.0:7447").first_holdoff_s == 1.0
+    assert KonsensConfig(listen="[::]:7447").first_holdoff_s == 1.0
+    assert KonsensConfig(listen="konsens.lan:7447").first_holdoff_s == 1.0
+    assert KonsensConfig(listen="127.0.0.1:7447").first_holdoff_s == 0.0
+    assert KonsensConfig(listen="localhost:7447").first_holdoff_s == 0.0
+    assert KonsensConfig(listen="0.0.0.0:7447", holdoff_s=0.0).first_holdoff_s == 0.0
+    with pytest.raises(ConfigError, match="holdoff_max_s: must be >= holdoff_s"):
+        KonsensConfig(listen="0.0.0.0:7447", holdoff_max_s=0.5)
 
 
 def test_a_failed_tls_handshake_holds_its_address_off_before_tls(
