@@ -76,7 +76,7 @@ DATA_DIR = DATA_ROOT / "wifine_floor5"
 FLOOR_DIRS = {5: DATA_DIR, 6: DATA_ROOT / "wifine_floor6"}
 MULTI_DIR = DATA_ROOT / "wifine_floor6" / "multifloor"
 FLOOR_OF_ID = {1: 5, 2: 6}  # upstream floorID -> floor (the README)
-PARTS = ("floor5", "floor6", "multifloor")
+PARTS = ("floor5", "floor6", "multifloor", "failure_modes")
 DENSITIES = ("third", "two_thirds")
 CELL_M = 2.0  # the protocol's map cell
 SKIP_SCANS = 5  # scored from the 6th scan of each walk on
@@ -89,6 +89,13 @@ TARGET_SPARSE_MEAN_M = 2.0  # a third of the walks
 TARGET_FLOOR_CORRECT = 0.98
 TARGET_SWITCH_SCANS = 3
 TARGET_MULTI_RATIO = 1.1
+THIN_STRETCH = 5  # failure modes: scans per stretch of the thinned case
+THIN_EVERY = 4  # every 4th stretch is thinned ...
+THIN_PHASE = 2  # ... from the third (scans 10-14, 30-34, ...)
+THIN_KEEP = (5, 4, 3, 1, 0)  # strongest APs kept on a thinned stretch's scans (0: empty)
+WRONG_MIN_M = 10.0  # a wrong start is at least this far from the truth when it can be
+WRONG_COV = (1.0, 1.0, 0.05)  # its pose covariance (m^2, m^2, rad^2): a confident lock
+LEFT_M = 3.0  # a wrong lock is left once the error is below this
 _STREAM_FILTER = 1
 _STREAM_ODOM = 2
 
@@ -192,10 +199,15 @@ def run_walk(
     index: int,
     filter_opts: Mapping[str, Any],
     known_floor: bool = False,
+    keep: np.ndarray | None = None,
+    start: tuple[float, float, float, np.ndarray] | None = None,
 ) -> dict[str, Any]:
-    """One test walk: per scan error (m), inside-95 and converged flags, reported floor
-    (-1 when the pose has none); injections. ``known_floor``: the walk's true floor is
-    given to the filter before every scan (``ParticleFilter.set_floor``)."""
+    """One test walk: per scan error (m), estimate (m), inside-95 and converged flags,
+    reported floor (-1 when the pose has none); injections. ``known_floor``: the walk's true
+    floor is given to the filter before every scan (``ParticleFilter.set_floor``).
+    ``keep`` (S,): per scan the number of its strongest APs kept (-1: all; 0: an empty
+    scan); ``start``: ``(x, y, theta, cov 3 x 3)`` the filter starts from
+    (``reset_gaussian``) instead of a uniform spread."""
     from haskond.filter import ParticleFilter
 
     rng = np.random.default_rng(_seed(seed, index, _STREAM_ODOM))
@@ -203,8 +215,11 @@ def run_walk(
     pf = ParticleFilter(
         radio_map, n_particles, seed=_seed(seed, index, _STREAM_FILTER), **filter_opts
     )
+    if start is not None:
+        pf.reset_gaussian(*start)
     n = len(walk.xy_m)
     err, inside, conv = np.empty(n), np.zeros(n, bool), np.zeros(n, bool)
+    est = np.empty((n, 2))
     floor = np.full(n, -1, np.int64)
     injected_early = updates_early = 0
     for k in range(n):
@@ -216,8 +231,12 @@ def run_walk(
         row = walk.rss_dbm[k]
         if known_floor and walk.floor is not None:
             pf.set_floor(int(walk.floor[k]))
-        pf.update({names[j]: float(row[j]) for j in np.flatnonzero(~np.isnan(row))})
+        heard = np.flatnonzero(~np.isnan(row))
+        if keep is not None and keep[k] >= 0:
+            heard = strongest(row, int(keep[k]))
+        pf.update({names[j]: float(row[j]) for j in heard})
         pose = pf.estimate()
+        est[k] = pose.x, pose.y
         tx, ty = walk.xy_m[k]
         err[k] = math.hypot(pose.x - tx, pose.y - ty)
         inside[k] = _inside_95(pose, tx, ty)
@@ -227,6 +246,7 @@ def run_walk(
     return {
         "floors": floor,
         "errors": err,
+        "estimates": est,
         "inside": inside,
         "converged": conv,
         "injected": pf.stats.injected,
@@ -365,6 +385,162 @@ def run_floor(
     return result, raw["errors"]
 
 
+def strongest(row_dbm: np.ndarray, n: int) -> np.ndarray:
+    """Column indexes of the ``n`` strongest detected APs of a scan (NaN = not detected),
+    strongest first; ties broken by column (stable)."""
+    heard = np.flatnonzero(~np.isnan(row_dbm))
+    order = np.argsort(-row_dbm[heard], kind="stable")
+    return heard[order[: max(n, 0)]]
+
+
+def thin_plan(n_scans: int) -> np.ndarray:
+    """Per scan of a walk the APs kept (-1: all): every ``THIN_EVERY``-th stretch of
+    ``THIN_STRETCH`` scans, from stretch ``THIN_PHASE`` on, keeps ``THIN_KEEP`` strongest
+    APs on its scans in turn (0: an empty scan)."""
+    keep = np.full(n_scans, -1, np.int64)
+    for k in range(n_scans):
+        s, j = divmod(k, THIN_STRETCH)
+        if s % THIN_EVERY == THIN_PHASE:
+            keep[k] = THIN_KEEP[j]
+    return keep
+
+
+def run_thinned(
+    radio_map: Any,
+    test: Sequence[Walk],
+    names: Sequence[str],
+    n_particles: int,
+    seed: int,
+    opts: Mapping[str, Any],
+) -> dict[str, Any]:
+    """Every test walk with stretches of near-empty scans (``thin_plan``): per thinned scan
+    the *jump*, the estimate's displacement beyond the walk's own (true) motion,
+    ``|(est_k - est_k-1) - (truth_k - truth_k-1)|``, against the same on the untouched
+    scored scans; the errors on the thinned scans and on the ``THIN_STRETCH`` scans after."""
+    jump_t, jump_n, err_t, err_after, err_all, inside_t = [], [], [], [], [], []
+    for w_i, walk in enumerate(test):
+        keep = thin_plan(len(walk.xy_m))
+        r = run_walk(radio_map, walk, names, n_particles, seed, w_i, opts, keep=keep)
+        est, truth = r["estimates"], walk.xy_m
+        jump = np.zeros(len(truth))
+        jump[1:] = np.hypot(*(np.diff(est, axis=0) - np.diff(truth, axis=0)).T)
+        thin = keep >= 0
+        after = np.zeros(len(truth), bool)
+        for k in np.flatnonzero(thin[:-1] & ~thin[1:]) + 1:
+            after[k : k + THIN_STRETCH] = True
+        scored = np.arange(len(truth)) >= SKIP_SCANS
+        jump_t.append(jump[thin & scored])
+        jump_n.append(jump[~thin & ~after & scored])
+        err_t.append(r["errors"][thin & scored])
+        err_after.append(r["errors"][after & scored])
+        err_all.append(r["errors"][scored])
+        inside_t.append(r["inside"][thin & scored])
+    jt, jn, et = np.concatenate(jump_t), np.concatenate(jump_n), np.concatenate(err_t)
+    return {
+        "thinned_scans": int(jt.size),
+        "jump_max_m": float(jt.max()),
+        "jump_mean_m": float(jt.mean()),
+        "jump_p95_m": float(np.percentile(jt, 95)),
+        "untouched_jump_mean_m": float(jn.mean()),
+        "untouched_jump_p95_m": float(np.percentile(jn, 95)),
+        "thinned_mean_m": float(et.mean()),
+        "thinned_p95_m": float(np.percentile(et, 95)),
+        "thinned_inside_95_ellipse": float(np.concatenate(inside_t).mean()),
+        "after_mean_m": float(np.concatenate(err_after).mean()),
+        "mean_m": float(np.concatenate(err_all).mean()),
+        "keep": list(THIN_KEEP),
+    }
+
+
+def wrong_start(radio_map: Any, xy_m: np.ndarray) -> np.ndarray:
+    """A wrong place to start a walk from ``xy_m``: the landmark nearest the mirror image
+    of it across the map's vertical centre line (the other wing), else across the
+    horizontal one, else through the centre, the first at least ``WRONG_MIN_M`` away
+    (the farthest of the three when none is)."""
+    x0, y0, x1, y1 = radio_map.bounds
+    x, y = float(xy_m[0]), float(xy_m[1])
+    lm = np.asarray(radio_map.positions, dtype=np.float64)
+    best = None
+    for mx, my in ((x0 + x1 - x, y), (x, y0 + y1 - y), (x0 + x1 - x, y0 + y1 - y)):
+        cand = lm[int(np.argmin(np.hypot(lm[:, 0] - mx, lm[:, 1] - my)))]
+        d = math.hypot(cand[0] - x, cand[1] - y)
+        if d >= WRONG_MIN_M:
+            return cand
+        if best is None or d > best[0]:
+            best = (d, cand)
+    assert best is not None
+    return best[1]
+
+
+def run_wrong_wing(
+    radio_map: Any,
+    test: Sequence[Walk],
+    names: Sequence[str],
+    n_particles: int,
+    seed: int,
+    opts: Mapping[str, Any],
+) -> dict[str, Any]:
+    """Every test walk started with the whole belief locked on a wrong place
+    (``wrong_start``, the true heading, pose covariance ``WRONG_COV``): per walk the scans
+    until the error is first below ``LEFT_M`` (the walk's length + 1 when never), and
+    whether the pose's 95 % ellipse held the truth while it was off."""
+    from bench.real_uji import headings
+
+    scans, offsets, inside_off, err_all, left = [], [], [], [], []
+    for w_i, walk in enumerate(test):
+        wx, wy = wrong_start(radio_map, walk.xy_m[0])
+        th = float(headings(walk.xy_m)[0])
+        start = (float(wx), float(wy), th, np.diag(WRONG_COV))
+        r = run_walk(radio_map, walk, names, n_particles, seed, w_i, opts, start=start)
+        e = r["errors"]
+        ok = np.flatnonzero(e < LEFT_M)
+        scans.append(int(ok[0]) if ok.size else len(e) + 1)
+        left.append(bool(ok.size))
+        offsets.append(math.hypot(wx - walk.xy_m[0, 0], wy - walk.xy_m[0, 1]))
+        off = e >= LEFT_M
+        inside_off.append(r["inside"][off])
+        err_all.append(e)
+    io = np.concatenate(inside_off)
+    return {
+        "walks": len(scans),
+        "start_offset_mean_m": float(np.mean(offsets)),
+        "left_fraction": float(np.mean(left)),
+        "scans_to_left_max": int(max(scans)),
+        "scans_to_left_mean": float(np.mean(scans)),
+        "scans_to_left": scans,
+        "off_scans": int(io.size),
+        "off_inside_95_ellipse": float(io.mean()) if io.size else None,
+        "mean_m": float(np.concatenate(err_all).mean()),
+        "left_m": LEFT_M,
+    }
+
+
+def run_failure_modes(
+    floor: int,
+    n_particles: int,
+    seed: int,
+    opts: Mapping[str, Any],
+    max_walks: int | None,
+    max_scans: int | None,
+) -> dict[str, Any]:
+    """Floor ``floor``'s full-survey map and test walks: the ``thinned`` and ``wrong_wing``
+    cases (issue 16 §1, near-empty scans and wrong locks)."""
+    from haskond.radiomap import RadioMap
+
+    t0 = time.perf_counter()
+    d = FLOOR_DIRS[floor]
+    train, test = load("train", d), _cut(load("test", d), max_walks, max_scans)
+    names = bssids(train[0].rss_dbm.shape[1])
+    pos, rss, _ = cell_samples(train)
+    radio_map = RadioMap.from_samples(pos, names, rss)
+    out = {
+        "thinned": run_thinned(radio_map, test, names, n_particles, seed, opts),
+        "wrong_wing": run_wrong_wing(radio_map, test, names, n_particles, seed, opts),
+    }
+    out["time_s"] = round(time.perf_counter() - t0, 3)
+    return out
+
+
 def two_floor_map(floors: Sequence[int] = (5, 6)) -> tuple[Any, list[str]]:
     """The building's map: each floor's training walks binned as on one floor, one map
     with a ``floor`` per landmark (no transition areas declared)."""
@@ -479,6 +655,11 @@ def run(
         both = len(single) == 2
         multi["single_floor_mean_m"] = float(np.concatenate(single).mean()) if both else None
         result["multifloor"] = multi
+    if "failure_modes" in parts:
+        result["failure_modes"] = {
+            f"floor{f}": run_failure_modes(f, n_particles, seed, opts, max_walks, max_scans)
+            for f in (5, 6)
+        }
     result["params"] = {
         "particles": n_particles,
         "seed": seed,
@@ -551,6 +732,24 @@ def _text(result: Mapping[str, Any]) -> str:
         lines.append(
             f"targets: floor correct >= {TARGET_FLOOR_CORRECT}, switch within "
             f"{TARGET_SWITCH_SCANS} scans, mean <= {TARGET_MULTI_RATIO} x single-floor"
+        )
+    for name, fm in result.get("failure_modes", {}).items():
+        t, ww = fm["thinned"], fm["wrong_wing"]
+        lines.append(
+            f"{name.replace('floor', 'floor ')} thinned ({t['thinned_scans']} scans kept to "
+            f"{t['keep']} APs): jump max {t['jump_max_m']:.2f} m, mean {t['jump_mean_m']:.2f} "
+            f"m, p95 {t['jump_p95_m']:.2f} m (untouched scans: mean "
+            f"{t['untouched_jump_mean_m']:.2f}, p95 {t['untouched_jump_p95_m']:.2f} m); error "
+            f"on them {t['thinned_mean_m']:.2f} m, after {t['after_mean_m']:.2f} m, all "
+            f"{t['mean_m']:.3f} m"
+        )
+        io = ww["off_inside_95_ellipse"]
+        lines.append(
+            f"{name.replace('floor', 'floor ')} wrong wing ({ww['walks']} walks, start "
+            f"{ww['start_offset_mean_m']:.1f} m off on average): left (< {ww['left_m']} m) on "
+            f"{ww['left_fraction']:.2f} of walks, scans to leave max {ww['scans_to_left_max']}, "
+            f"mean {ww['scans_to_left_mean']:.1f}; inside 95% while off "
+            f"{'-' if io is None else f'{io:.2f}'} ({ww['off_scans']} scans)"
         )
     return "\n".join(lines)
 

@@ -182,6 +182,7 @@ class FilterStats:
     capped_updates: int = 0
     invalid_rss: int = 0
     duplicate_aps: int = 0
+    thin_scans: int = 0
 
 
 _FILTER_FIELDS = {f.name for f in fields(FilterOptions)}
@@ -566,11 +567,12 @@ class ParticleFilter:
         if self._units_stale:
             model.units_of(self._buf[:2])
             self._units_stale = False
+        thin = self._thin(k)
         if self._floors is not None and isinstance(model, FloorMeasurementModel):
             self._floors.switch(self._buf, self._rng, self.options)
-            ll_all = model.loglik(k, self._ll, self._floors.index)
+            ll_all = model.loglik(k, self._ll, self._floors.index, thin)
         else:
-            ll_all = model.loglik(k, self._ll)
+            ll_all = model.loglik(k, self._ll, heard_only=thin)
         ll = ll_all[: self.n]
         w = self._w
         peak = float(np.maximum.reduce(ll))
@@ -609,6 +611,29 @@ class ParticleFilter:
             self._resample(inject)  # the resampler takes unnormalised weights
         else:
             np.multiply(w, float(1.0 / total), out=w)
+        return True
+
+    def _thin(self, k: int) -> bool:
+        """Whether a scan of ``k`` known APs is *thin*: fewer than ``thin_scan_fraction`` of
+        the APs a scan is expected to hear where the belief is (its weighted mean of the
+        detection model's expected count). Such a scan is scored on the RSS of its APs
+        alone: a truncated scan (a scanner that returned early, a blocked antenna) says
+        nothing about the APs it lacks, which would otherwise pull the belief towards the
+        places where little is heard."""
+        f = self.measurement_options.thin_scan_fraction
+        if f <= 0.0:
+            return False
+        w, model = self._w, self.model
+        total = float(np.add.reduce(w))
+        if isinstance(model, FloorMeasurementModel) and self._floors is not None:
+            expected = model.expected_at(w, total, self._floors.index)
+        elif isinstance(model, MeasurementModel):
+            expected = model.expected_at(w, total)
+        else:
+            return False
+        if k >= f * expected:
+            return False
+        self.stats.thin_scans += 1
         return True
 
     def _capped_weights(self, ll: NDArray[np.float32]) -> float:

@@ -71,6 +71,7 @@ class MeasurementOptions:
     detect_prior_scans: float = 2.0
     temper: float | Literal["auto"] = "auto"
     k_eff: float = 6.0
+    thin_scan_fraction: float = 0.25
     gp_kernel: Literal["matern12", "matern32"] = "matern12"
     gp_length_factor: float = 2.0
     gp_sigma_db: float = 6.0
@@ -89,6 +90,7 @@ class MeasurementOptions:
             use_map_std=False,
             missing="ignore",
             temper=1.0,
+            thin_scan_fraction=0.0,
         )
 
     def with_overrides(self, **kw: Any) -> MeasurementOptions:
@@ -153,8 +155,10 @@ class MeasurementModel:
             miss = np.log1p(-p_det)
             c_obs = c_obs + np.log(p_det) - miss
             miss_total = miss.sum(axis=1)
+            expected = p_det.sum(axis=1)
         else:
             miss_total = np.zeros(u)
+            expected = np.zeros(u)
         # The log-likelihood of one AP is scale * (kernel(r') + c'), with r' the residual
         # pre-scaled so that kernel is log1p(r'^2) (Student) or r'^2 (Gaussian).
         if o.likelihood == "gaussian":
@@ -166,6 +170,10 @@ class MeasurementModel:
         else:
             raise ValueError(f"unknown likelihood {o.likelihood!r}")
         self._scale = scale
+        self._log_pre = F32(math.log(pre))
+        # APs a scan at each unit is expected to hear (the detection model's; 0 without it)
+        self.expected_detections = expected.astype(F32)  # (U,)
+        self._e_units = np.empty(n, F32)
         self.expected_rss_dbm = mu  # (U, A) float64, for inspection and tests
         self.sigma_dbm = sigma
         self._mu = np.ascontiguousarray(mu.T, dtype=F32)  # (A, U)
@@ -257,8 +265,16 @@ class MeasurementModel:
             return min(1.0, self.options.k_eff / max(k, 1))
         return float(t)
 
-    def unit_loglik(self, k: int) -> NDArray[F32]:
-        """Tempered log-likelihood of the scan (``set_scan_all``) at every unit."""
+    def expected_at(self, w: NDArray[np.float32], total: float) -> float:
+        """The weighted mean (weights ``w`` summing to ``total``) over the particles of the
+        number of APs a scan at their unit is expected to hear (``units_of`` current)."""
+        e = self.expected_detections.take(self.particle_units, out=self._e_units, mode="clip")
+        return float(np.dot(e, w)) / total
+
+    def unit_loglik(self, k: int, heard_only: bool = False) -> NDArray[F32]:
+        """Tempered log-likelihood of the scan (``set_scan_all``) at every unit.
+        ``heard_only``: the RSS of the scan's APs alone, without the detection terms (a
+        partial scan says nothing about the APs it lacks)."""
         u = self.n_units
         table = self._table
         for s in range(0, k, self._kc):
@@ -266,21 +282,29 @@ class MeasurementModel:
             m, sg = self._rows(e, u)
             self._mu.take(self._obs[s : s + e], axis=0, out=m[:e], mode="clip")
             self._isig.take(self._obs[s : s + e], axis=0, out=sg, mode="clip")
-            self._c.take(self._obs[s : s + e], axis=0, out=self._cc_rows(e, u), mode="clip")
-            self._score(s, e, m, sg, self._cc_rows(e, u))
+            cc = self._cc_rows(e, u)
+            if heard_only:
+                self._sigma_only(sg, cc)
+            else:
+                self._c.take(self._obs[s : s + e], axis=0, out=cc, mode="clip")
+            self._score(s, e, m, sg, cc)
             if s == 0:
-                np.copyto(m[e], self._miss)
+                if heard_only:
+                    m[e].fill(0.0)
+                else:
+                    np.copyto(m[e], self._miss)
             self._accumulate(s, e, m, table)
         np.multiply(table, self._scale * self.temper_for(k), out=table)
         return table
 
-    def loglik(self, k: int, out: NDArray[F32]) -> NDArray[F32]:
-        """Tempered log-likelihood of the scan for every entry of ``units`` into ``out``.
+    def loglik(self, k: int, out: NDArray[F32], heard_only: bool = False) -> NDArray[F32]:
+        """Tempered log-likelihood of the scan for every entry of ``units`` into ``out``
+        (``heard_only``: as in :meth:`unit_loglik`).
 
         The particles' units must be current (``units_of``). ``k >= 1`` APs must be set.
         """
         if self.per_unit:
-            return self.unit_loglik(k).take(self.units, out=out, mode="clip")
+            return self.unit_loglik(k, heard_only).take(self.units, out=out, mode="clip")
         units = self.units
         w = units.shape[0]
         for s in range(0, k, self._kc):
@@ -291,10 +315,16 @@ class MeasurementModel:
             cc = self._cc_rows(e, w)
             self._flat_mu.take(idx, out=m[:e], mode="clip")
             self._flat_isig.take(idx, out=sg, mode="clip")
-            self._flat_c.take(idx, out=cc, mode="clip")
+            if heard_only:
+                self._sigma_only(sg, cc)
+            else:
+                self._flat_c.take(idx, out=cc, mode="clip")
             self._score(s, e, m, sg, cc)
             if s == 0:
-                self._miss.take(units, out=m[e], mode="clip")
+                if heard_only:
+                    m[e].fill(0.0)
+                else:
+                    self._miss.take(units, out=m[e], mode="clip")
             self._accumulate(s, e, m, out)
         np.multiply(out, self._scale * self.temper_for(k), out=out)
         return out
@@ -306,6 +336,13 @@ class MeasurementModel:
             self._m_buf[: (e + 1) * w].reshape(e + 1, w),
             self._s_buf[: e * w].reshape(e, w),
         )
+
+    def _sigma_only(self, sg: NDArray[np.float32], cc: NDArray[np.float32]) -> None:
+        """``cc`` = the constant term without detection, ``-log sigma / scale``, from the
+        inverse-sigma rows ``sg`` (``pre / sigma``)."""
+        np.log(sg, out=cc)
+        np.subtract(cc, self._log_pre, out=cc)
+        np.multiply(cc, F32(1.0 / self._scale), out=cc)
 
     def _cc_rows(self, e: int, w: int) -> NDArray[np.float32]:
         """Contiguous ``(e, w)`` rows for the constant terms."""
@@ -520,12 +557,31 @@ class FloorMeasurementModel:
         """The tempering exponent (the same on every floor)."""
         return self.models[0].temper_for(k)
 
-    def loglik(self, k: int, out: NDArray[F32], floor_index: NDArray[np.intp]) -> NDArray[F32]:
+    def expected_at(
+        self, w: NDArray[np.float32], total: float, floor_index: NDArray[np.intp]
+    ) -> float:
+        """:meth:`MeasurementModel.expected_at`, each particle on its own floor."""
+        acc = 0.0
+        for i, m in enumerate(self.models):
+            np.equal(floor_index, i, out=self._mask)
+            e = m.expected_detections.take(m.particle_units, out=m._e_units, mode="clip")
+            np.multiply(e, self._mask, out=e)
+            acc += float(np.dot(e, w))
+        return acc / total
+
+    def loglik(
+        self,
+        k: int,
+        out: NDArray[F32],
+        floor_index: NDArray[np.intp],
+        heard_only: bool = False,
+    ) -> NDArray[F32]:
         """Tempered log-likelihood of the scan for each particle on its floor
-        (``floor_index``, ``(N,)``), then each probe on its own floor, into ``out``."""
+        (``floor_index``, ``(N,)``), then each probe on its own floor, into ``out``
+        (``heard_only``: :meth:`MeasurementModel.unit_loglik`)."""
         n, off = self.n, self.n
         for i, m in enumerate(self.models):
-            o = m.loglik(k, self._outs[i])
+            o = m.loglik(k, self._outs[i], heard_only)
             np.equal(floor_index, i, out=self._mask)
             np.copyto(out[:n], o[:n], where=self._mask)
             out[off : off + m.n_probes] = o[n:]
