@@ -348,6 +348,7 @@ class ParticleFilter:
             converged_heading_r=fo.converged_heading_r,
         )
         self._last_log_evidence = 0.0
+        self._thin_expected = 0.0
         self._uniform = True
         self._travel_m = 0.0
         self._moved_m = 0.0
@@ -573,6 +574,11 @@ class ParticleFilter:
             ll_all = model.loglik(k, self._ll, self._floors.index, thin)
         else:
             ll_all = model.loglik(k, self._ll, heard_only=thin)
+        if thin:  # each AP weighs what it weighs in a full scan of the expected size
+            t = model.temper_for(k)
+            full = model.temper_for(max(k, math.ceil(self._thin_expected)))
+            if full < t:
+                np.multiply(ll_all, F32(full / t), out=ll_all)
         ll = ll_all[: self.n]
         w = self._w
         peak = float(np.maximum.reduce(ll))
@@ -619,7 +625,8 @@ class ParticleFilter:
         detection model's expected count). Such a scan is scored on the RSS of its APs
         alone: a truncated scan (a scanner that returned early, a blocked antenna) says
         nothing about the APs it lacks, which would otherwise pull the belief towards the
-        places where little is heard."""
+        places where little is heard; and tempered as a full scan of the expected size
+        would be, so each of its APs weighs what it weighs in a full scan."""
         f = self.measurement_options.thin_scan_fraction
         if f <= 0.0:
             return False
@@ -633,6 +640,7 @@ class ParticleFilter:
             return False
         if k >= f * expected:
             return False
+        self._thin_expected = expected
         self.stats.thin_scans += 1
         return True
 

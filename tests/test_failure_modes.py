@@ -1,0 +1,146 @@
+"""The failure modes behind the p95 on real floors (issue 16 §1), each from a real case: a
+short stretch of WiFine floor 5's test walk 3 (``bench/data/wifine_floor5/``, MIT) on the
+map of its 15 training walks, 300 particles, exact odometry from the ground truth.
+
+* a near-empty scan (1, 2 or 5 of the ~50 APs a scan there hears, or none) must not move
+  the belief beyond the robot's own motion: before the thin-scan rule
+  (``thin_scan_fraction``) the misses of the ~45 APs the scan lacked pulled the belief
+  towards places where little is heard (2-4 m on this walk; 33 m on floor 5's bench,
+  ``bench/real_wifine.py --parts failure_modes``);
+* a belief locked onto a wrong place (the other wing, 49 m off, or a landmark 6 m off)
+  is left within a bounded number of scans (sensor resetting, ``haskond.recovery``);
+* while such a wrong lock lasts, the reported covariance widens so that its 95 % ellipse
+  holds the truth.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from haskond.filter import ParticleFilter
+from haskond.radiomap import RadioMap
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # `bench` is a folder of the checkout, not an installed package
+    sys.path.insert(0, str(ROOT))
+
+from bench import real_wifine as rw  # noqa: E402
+from bench.real_uji import headings, walk_odometry  # noqa: E402
+
+WALK = 2  # floor 5's third test walk (53 scans)
+PARTICLES = 300
+SEED = 1
+START_COV = np.diag([1.0, 1.0, 0.05])  # a confident pose (m^2, m^2, rad^2)
+THIN_AT = 11  # the scan thinned (the belief has tracked the walk for 11 scans)
+JUMP_BOUND_M = 0.3  # beyond the robot's own motion (before the rule: 0.9-1.1 m here)
+STRETCH_JUMP_BOUND_M = 1.0  # on each scan of a stretch of them (before: up to 9 m here)
+LEFT_M = 3.0
+LEFT_WITHIN_SCANS = 5
+SD = [0.0]  # the last step's largest reported standard deviation (m)
+
+
+@functools.cache
+def floor5() -> tuple[RadioMap, list[str], rw.Walk]:
+    d = rw.FLOOR_DIRS[5]
+    train = rw.load("train", d)
+    names = rw.bssids(train[0].rss_dbm.shape[1])
+    pos, rss, _ = rw.cell_samples(train)
+    return RadioMap.from_samples(pos, names, rss), names, rw.load("test", d)[WALK]
+
+
+def scan(k: int, keep: int | None = None) -> dict[str, float]:
+    """Scan ``k`` of the walk, or only its ``keep`` strongest APs."""
+    _, names, walk = floor5()
+    row = walk.rss_dbm[k]
+    heard = np.flatnonzero(~np.isnan(row)) if keep is None else rw.strongest(row, keep)
+    return {names[j]: float(row[j]) for j in heard}
+
+
+def start(xy_m: np.ndarray, **options: Any) -> ParticleFilter:
+    radio_map, _, walk = floor5()
+    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, **options)
+    pf.reset_gaussian(float(xy_m[0]), float(xy_m[1]), float(headings(walk.xy_m)[0]), START_COV)
+    return pf
+
+
+def step(pf: ParticleFilter, k: int, keep: int | None = None) -> tuple[float, float, bool]:
+    """Predict to scan ``k`` (exact odometry), update, estimate: (x, y, truth inside the
+    reported 95 % ellipse); the pose's largest x-y standard deviation (m) in ``SD[0]``."""
+    walk = floor5()[2]
+    if k > 0:
+        dx, dy, dth = walk_odometry(walk.xy_m, None)[1][k - 1]
+        pf.predict(float(dx), float(dy), float(dth))
+    pf.update(scan(k, keep))
+    pose = pf.estimate()
+    e = walk.xy_m[k] - (pose.x, pose.y)
+    SD[0] = math.sqrt(float(np.linalg.eigvalsh(np.asarray(pose.cov)[:2, :2])[-1]))
+    d2 = float(e @ np.linalg.solve(np.asarray(pose.cov)[:2, :2], e))
+    return pose.x, pose.y, d2 <= rw.CHI2_2D_95
+
+
+@pytest.mark.parametrize("keep", [1, 2, 5])
+def test_a_near_empty_scan_does_not_move_the_belief(keep: int) -> None:
+    walk = floor5()[2]
+    pf = start(walk.xy_m[0])
+    for k in range(THIN_AT):
+        x, y, _ = step(pf, k)
+    before = np.array([x, y])
+    assert math.dist(before, walk.xy_m[THIN_AT - 1]) < 1.5  # tracking before the thin scan
+    x, y, _ = step(pf, THIN_AT, keep)
+    motion = walk.xy_m[THIN_AT] - walk.xy_m[THIN_AT - 1]
+    jump = float(np.hypot(*(np.array([x, y]) - before - motion)))
+    assert jump <= JUMP_BOUND_M, f"{keep} APs moved the belief {jump:.2f} m beyond the motion"
+    assert pf.stats.thin_scans == 1
+
+
+def test_a_stretch_of_near_empty_scans_keeps_the_track() -> None:
+    """Five scans in a row with 5, 4, 3, 1 and 0 APs, then full scans again."""
+    walk = floor5()[2]
+    pf = start(walk.xy_m[0])
+    for k in range(THIN_AT):
+        x, y, _ = step(pf, k)
+    for k, keep in zip(range(THIN_AT, THIN_AT + 5), (5, 4, 3, 1, 0), strict=True):
+        px, py = x, y
+        x, y, _ = step(pf, k, keep)
+        motion = walk.xy_m[k] - walk.xy_m[k - 1]
+        assert float(np.hypot(x - px - motion[0], y - py - motion[1])) <= STRETCH_JUMP_BOUND_M
+    assert pf.stats.no_common_ap == 1  # the empty scan: no update at all
+    errors = [math.dist(step(pf, k)[:2], walk.xy_m[k]) for k in range(THIN_AT + 5, THIN_AT + 10)]
+    assert max(errors) < LEFT_M  # before the rule: 5-8 m off after such a stretch
+
+
+@pytest.mark.parametrize("min_offset_m", [6.0, None])  # None: the other wing (49 m)
+def test_a_wrong_lock_is_left_and_widens_the_covariance(min_offset_m: float | None) -> None:
+    """Left within ``LEFT_WITHIN_SCANS`` scans. Meanwhile the reported covariance widens:
+    to hold the truth in its 95 % ellipse from the first scan when the lock is far off
+    (the other wing); to a standard deviation of at least 0.3 x the offset when it is
+    6 m off (the first scan cannot yet tell such a lock from a correct belief)."""
+    radio_map, _, walk = floor5()
+    lm = np.asarray(radio_map.positions)
+    if min_offset_m is None:
+        wrong = rw.wrong_start(radio_map, walk.xy_m[0])
+    else:
+        d = np.hypot(*(lm - walk.xy_m[0]).T)
+        wrong = lm[int(np.argmin(np.where(d >= min_offset_m, d, np.inf)))]
+    assert math.dist(wrong, walk.xy_m[0]) >= 6.0
+    offset = math.dist(wrong, walk.xy_m[0])
+    pf = start(wrong)
+    widest = 0.0
+    for k in range(LEFT_WITHIN_SCANS + 1):
+        x, y, inside = step(pf, k)
+        err = math.dist((x, y), walk.xy_m[k])
+        if err < LEFT_M:
+            break
+        widest = max(widest, SD[0])
+        # what the filter cannot yet avoid it must at least report
+        if min_offset_m is None:
+            assert inside, f"scan {k}: {err:.1f} m off outside the reported 95 % ellipse"
+    assert err < LEFT_M, f"still {err:.1f} m off after {LEFT_WITHIN_SCANS + 1} scans"
+    assert widest >= 0.3 * offset
