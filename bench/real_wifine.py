@@ -45,11 +45,21 @@ Protocol (``bench/data/wifine_floor5/README.md``, issue 9):
   is given to the filter before every scan (``ParticleFilter.set_floor``): the rides'
   single-floor figure. ``val``: the same on the validation rides.
 
+* **Failure modes** (``failure_modes``, issue 16 §1; floors 5 and 6, full survey, the same
+  test walks and seeds): ``thinned``, every ``THIN_EVERY``-th stretch of ``THIN_STRETCH``
+  scans (from scan 10) keeps only its ``THIN_KEEP`` strongest APs (0: an empty scan); the
+  *jump* of a scan, the estimate's displacement beyond the walk's true motion, on those
+  scans against the untouched ones, and the errors (``run_thinned``). ``wrong_wing``, every
+  test walk started with the whole belief on the other wing (``wrong_start``); the scans
+  until the error is below ``LEFT_M`` and the coverage of the reported ellipse while it is
+  not (``run_wrong_wing``).
+
 Seeds: walk ``w``'s filter and odometry noise derive from ``--seed`` with
 ``numpy.random.SeedSequence([seed, w, stream])``.
 
     python bench/real_wifine.py [--particles 5000] [--seed 0] [--walks N] [--scans N]
-                                [--parts floor5 floor6 multifloor] [--no-sparse] [--json]
+                                [--parts floor5 floor6 multifloor failure_modes]
+                                [--no-sparse] [--json]
 """
 
 from __future__ import annotations
