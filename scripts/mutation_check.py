@@ -347,6 +347,23 @@ MUTATIONS = (
         "the sign of ahead()'s dy'/dtheta Jacobian term flipped",
         ("tests/test_scan_timing.py",),
     ),
+    # --- failure modes (issue 16 §1) ---
+    Mutation(
+        "thin-scan-keeps-misses",
+        "haskond/filter.py",
+        r"ll_all = model\.loglik\(k, self\._ll, heard_only=thin\)",
+        "ll_all = model.loglik(k, self._ll)",
+        "a thin scan scored with the detection terms of the APs it lacks",
+        ("tests/test_failure_modes.py",),
+    ),
+    Mutation(
+        "thin-scan-own-temper",
+        "haskond/filter.py",
+        r"if full < t:",
+        "if False:",
+        "a thin scan tempered by its own AP count, not as a full scan of the expected size",
+        ("tests/test_failure_modes.py",),
+    ),
 )
 
 
