@@ -191,6 +191,10 @@ class Estimator:
         heading_r = math.hypot(float(mom[0]), float(mom[1])) / weight
         return self._heading_ok(heading_r, travel_m)
 
+    def fits(self, cov: NDArray[np.float64]) -> bool:
+        """The 95 % ellipse of the reported covariance ``cov`` fits in the promised radius."""
+        return self._tight(_var_max(cov))
+
     def _tight(self, var_m2: float) -> bool:
         """The 95 % ellipse of a reported covariance whose largest x-y variance is ``var_m2``
         (m^2) fits in the promised radius."""

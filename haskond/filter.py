@@ -101,6 +101,15 @@ class FilterOptions:
             landmarks has an error a particle cloud does not show (3.0, 4 and 0.10,
             calibrated for 95 % coverage on three real floors, ``docs/filter.md``; 1, 1
             and 0 in the paper preset).
+        cov_jump_factor, cov_jump_memory: a memory of the estimate's recent jumps widens
+            the pose covariance: the first estimate after each update measures its
+            displacement beyond the odometry's motion since the last such estimate, and
+            J = max(``cov_jump_memory`` x J, jump^2) (m^2) learns it;
+            ``cov_jump_factor`` x J is added to the x and y variances (``converged`` is then
+            judged on the widened ellipse). A jump means the estimate before or after it
+            was off by about that much, and a divergence the filter cannot avoid shows as
+            one (issue 16 §2); 0 (default for now) disables it: measured in
+            ``docs/filter.md``.
         converged_radius_m: the radius (m) ``converged`` promises: the reported 95 %
             ellipse fits in it; None: ``converged_radius_spacings`` x the median landmark
             spacing (the map's resolution sets what can be promised). ``converged`` also
@@ -142,6 +151,8 @@ class FilterOptions:
     cov_spread_factor: float = 3.0
     cov_still_scans: int = 4
     cov_map_factor: float = 0.10
+    cov_jump_factor: float = 0.0
+    cov_jump_memory: float = 0.85
     converged_radius_m: float | None = None
     converged_radius_spacings: float = 4.0
     converged_weight: float = 0.9
@@ -245,6 +256,8 @@ class ParticleFilter:
             raise ValueError("cov_spread_factor must be > 0")
         if not fo.cov_map_factor >= 0:
             raise ValueError("cov_map_factor must be >= 0")
+        if not (fo.cov_jump_factor >= 0.0 and 0.0 <= fo.cov_jump_memory < 1.0):
+            raise ValueError("need cov_jump_factor >= 0 and 0 <= cov_jump_memory < 1")
         if fo.cov_still_scans < 1:
             raise ValueError("cov_still_scans must be >= 1")
         if not (0.0 <= fo.floor_switch_p <= 1.0 and 0.0 <= fo.floor_transition_p <= 1.0):
@@ -355,6 +368,10 @@ class ParticleFilter:
         self._still_m = 0.0
         self._still_scans = 0
         self._still_after_m = 0.5 * spacing_m
+        self._odo = [0.0, 0.0, 0.0]  # the odometry's own pose (m, m, rad), from predict
+        self._last_est: tuple[float, float, float, float, float, float] | None = None
+        self._jump_var_m2 = 0.0
+        self._jump_due = False  # an update since the last estimate: the jump memory learns
         # the floor of a one-floor map with floors; a map without floors: None
         self._only_floor = radio_map.floor_ids[0] if len(radio_map.floor_ids) == 1 else None
         self._floors: _Floors | None = _Floors(radio_map, n) if multi else None
@@ -488,6 +505,9 @@ class ParticleFilter:
         self._still_scans = 0
         self.estimator.reset()
         self.recovery.reset()
+        self._last_est = None
+        self._jump_var_m2 = 0.0
+        self._jump_due = False
         self._belief_ok = False
 
     def _clamp(self) -> None:
@@ -509,6 +529,12 @@ class ParticleFilter:
         self._travel_m += step_m
         self._moved_m += step_m
         self._still_m += step_m
+        if self.options.cov_jump_factor > 0.0:
+            o = self._odo
+            c, s = math.cos(o[2]), math.sin(o[2])
+            o[0] += c * dx_m - s * dy_m
+            o[1] += s * dx_m + c * dy_m
+            o[2] += dtheta_rad
         self.motion.apply(self._buf, dx_m, dy_m, dtheta_rad, self._rng)
         self._clamp()
         self._units_stale = True
@@ -553,6 +579,7 @@ class ParticleFilter:
             self.stats.no_common_ap += 1
             return False
         self.stats.updates += 1
+        self._jump_due = True
         if self._still_scans == 0 or self._still_m >= self._still_after_m:
             self._still_scans, self._still_m = 1, 0.0  # a new place: its own map error
         else:
@@ -706,17 +733,47 @@ class ParticleFilter:
         floor's particles (``ess`` stays the whole set's)."""
         floors = self._floors
         if floors is None:
-            pose = self.estimator.estimate(
-                self._buf, self._w, self.ess, self._travel_m, self._still_scans
+            pose = self._widened(
+                self.estimator.estimate(
+                    self._buf, self._w, self.ess, self._travel_m, self._still_scans
+                )
             )
             self._belief_ok = pose.converged  # lets a converged belief teach the RSS offset
             return pose if self._only_floor is None else replace(pose, floor=self._only_floor)
         best, w_best = floors.majority(self._w)
-        pose = self.estimator.estimate(
-            self._buf, w_best, self.ess, self._travel_m, self._still_scans
+        pose = self._widened(
+            self.estimator.estimate(self._buf, w_best, self.ess, self._travel_m, self._still_scans)
         )
         self._belief_ok = pose.converged
         return replace(pose, floor=int(floors.ids[best]))
+
+    def _widened(self, pose: Pose) -> Pose:
+        """``pose`` with the jump memory (``cov_jump_factor``) on its x and y variances."""
+        factor = self.options.cov_jump_factor
+        if factor <= 0.0:
+            return pose
+        if self._jump_due:  # the first estimate after an update: measure its jump
+            self._jump_due = False
+            ox, oy, oth = self._odo
+            last, self._last_est = self._last_est, (pose.x, pose.y, pose.theta, ox, oy, oth)
+            if last is not None:
+                ex, ey, eth, lx, ly, lth = last
+                # the odometry's motion since the last estimate, in that estimate's frame
+                rot = eth - lth
+                c, s = math.cos(rot), math.sin(rot)
+                dx, dy = ox - lx, oy - ly
+                jx = pose.x - ex - (c * dx - s * dy)
+                jy = pose.y - ey - (s * dx + c * dy)
+                j = self.options.cov_jump_memory * self._jump_var_m2
+                self._jump_var_m2 = max(j, jx * jx + jy * jy)
+        if self._jump_var_m2 <= 0.0:
+            return pose
+        cov = np.array(pose.cov, dtype=np.float64)
+        extra = factor * self._jump_var_m2
+        cov[0, 0] += extra
+        cov[1, 1] += extra
+        converged = pose.converged and self.estimator.fits(cov)
+        return replace(pose, cov=cov, converged=converged)
 
 
 class _Floors:

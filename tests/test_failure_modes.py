@@ -44,6 +44,7 @@ STRETCH_JUMP_BOUND_M = 1.0  # on each scan of a stretch of them (before: up to 9
 LEFT_M = 3.0
 LEFT_WITHIN_SCANS = 5
 SD = [0.0]  # the last step's largest reported standard deviation (m)
+POSE: list[Any] = [None]  # the last step's pose
 
 
 @functools.cache
@@ -78,7 +79,7 @@ def step(pf: ParticleFilter, k: int, keep: int | None = None) -> tuple[float, fl
         dx, dy, dth = walk_odometry(walk.xy_m, None)[1][k - 1]
         pf.predict(float(dx), float(dy), float(dth))
     pf.update(scan(k, keep))
-    pose = pf.estimate()
+    pose = POSE[0] = pf.estimate()
     e = walk.xy_m[k] - (pose.x, pose.y)
     SD[0] = math.sqrt(float(np.linalg.eigvalsh(np.asarray(pose.cov)[:2, :2])[-1]))
     d2 = float(e @ np.linalg.solve(np.asarray(pose.cov)[:2, :2], e))
@@ -144,3 +145,35 @@ def test_a_wrong_lock_is_left_and_widens_the_covariance(min_offset_m: float | No
             assert inside, f"scan {k}: {err:.1f} m off outside the reported 95 % ellipse"
     assert err < LEFT_M, f"still {err:.1f} m off after {LEFT_WITHIN_SCANS + 1} scans"
     assert widest >= 0.3 * offset
+
+
+def test_the_jump_memory_widens_the_covariance_after_a_jump_and_forgets_it() -> None:
+    """``cov_jump_factor`` (opt-in): leaving a 6 m wrong lock is a jump of the estimate
+    beyond the odometry; the x and y variances grow by about its square, then the memory
+    decays by ``cov_jump_memory`` per scan. The belief itself is the same with and
+    without it (same seed: the same particles and estimates)."""
+    radio_map, _, walk = floor5()
+    lm = np.asarray(radio_map.positions)
+    d = np.hypot(*(lm - walk.xy_m[0]).T)
+    wrong = lm[int(np.argmin(np.where(d >= 6.0, d, np.inf)))]
+    runs = []
+    for factor in (0.0, 1.0):
+        pf = start(wrong, cov_jump_factor=factor, cov_jump_memory=0.5)
+        poses = []
+        for k in range(8):
+            step(pf, k)
+            poses.append(POSE[0])
+        runs.append(poses)
+    off, on = runs
+    assert [(p.x, p.y) for p in off] == [(p.x, p.y) for p in on]
+    extra = np.array([b.cov[0, 0] - a.cov[0, 0] for a, b in zip(off, on, strict=True)])
+    assert np.allclose(extra, [b.cov[1, 1] - a.cov[1, 1] for a, b in zip(off, on, strict=True)])
+    est = np.array([(p.x, p.y) for p in off])
+    jumps = np.hypot(*(np.diff(est, axis=0) - np.diff(walk.xy_m[:8], axis=0)).T)
+    k = int(np.argmax(jumps)) + 1  # the scan the lock is left on
+    assert jumps[k - 1] > 3.0
+    assert extra[k] >= 0.5 * jumps[k - 1] ** 2  # about the jump squared
+    assert extra[0] == 0.0  # nothing to compare the first estimate with
+    # afterwards it decays (halves per scan here) unless a larger jump comes
+    later = extra[k + 1 :]
+    assert later[-1] < 0.3 * extra[k]
