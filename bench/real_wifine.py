@@ -106,6 +106,8 @@ THIN_KEEP = (5, 4, 3, 1, 0)  # strongest APs kept on a thinned stretch's scans (
 WRONG_MIN_M = 10.0  # a wrong start is at least this far from the truth when it can be
 WRONG_COV = (1.0, 1.0, 0.05)  # its pose covariance (m^2, m^2, rad^2): a confident lock
 LEFT_M = 3.0  # a wrong lock is left once the error is below this
+GLITCH_AT = 10  # the odometry glitch of the glitch case: before this scan ...
+GLITCH_M = 8.0  # ... a phantom forward move of this length
 _STREAM_FILTER = 1
 _STREAM_ODOM = 2
 
@@ -211,13 +213,15 @@ def run_walk(
     known_floor: bool = False,
     keep: np.ndarray | None = None,
     start: tuple[float, float, float, np.ndarray] | None = None,
+    glitch: tuple[int, float] | None = None,
 ) -> dict[str, Any]:
     """One test walk: per scan error (m), estimate (m), inside-95 and converged flags,
     reported floor (-1 when the pose has none); injections. ``known_floor``: the walk's true
     floor is given to the filter before every scan (``ParticleFilter.set_floor``).
     ``keep`` (S,): per scan the number of its strongest APs kept (-1: all; 0: an empty
     scan); ``start``: ``(x, y, theta, cov 3 x 3)`` the filter starts from
-    (``reset_gaussian``) instead of a uniform spread."""
+    (``reset_gaussian``) instead of a uniform spread; ``glitch``: ``(k, metres)`` an
+    odometry glitch, a phantom forward move of that length before scan ``k``."""
     from haskond.filter import ParticleFilter
 
     rng = np.random.default_rng(_seed(seed, index, _STREAM_ODOM))
@@ -238,6 +242,8 @@ def run_walk(
         if k > 0:
             dx, dy, dth = odom[k - 1]
             pf.predict(float(dx), float(dy), float(dth))
+        if glitch is not None and k == glitch[0]:
+            pf.predict(glitch[1], 0.0, 0.0)
         row = walk.rss_dbm[k]
         if known_floor and walk.floor is not None:
             pf.set_floor(int(walk.floor[k]))
@@ -525,6 +531,52 @@ def run_wrong_wing(
     }
 
 
+def run_glitch(
+    radio_map: Any,
+    test: Sequence[Walk],
+    names: Sequence[str],
+    n_particles: int,
+    seed: int,
+    opts: Mapping[str, Any],
+) -> dict[str, Any]:
+    """Every test walk longer than ``GLITCH_AT`` + 5 scans, started on the truth (pose
+    covariance ``WRONG_COV``), with an odometry glitch before scan ``GLITCH_AT``: a phantom
+    forward move of ``GLITCH_M`` that carries the belief off while the recovery has
+    learnt a correct belief's gap (the wrong lock of a walk in progress). Per walk the scans
+    from the glitch until the error is below ``LEFT_M`` (0: at once; the rest of the walk
+    + 1 when never), and the ellipse's coverage while it is not."""
+    from bench.real_uji import headings
+
+    scans, inside_off, err_after, left = [], [], [], []
+    walks = [w for w in test if len(w.xy_m) > GLITCH_AT + 5]
+    for w_i, walk in enumerate(walks):
+        th = float(headings(walk.xy_m)[0])
+        start = (float(walk.xy_m[0, 0]), float(walk.xy_m[0, 1]), th, np.diag(WRONG_COV))
+        r = run_walk(
+            radio_map, walk, names, n_particles, seed, w_i, opts,
+            start=start, glitch=(GLITCH_AT, GLITCH_M),
+        )  # fmt: skip
+        e = r["errors"][GLITCH_AT:]
+        ok = np.flatnonzero(e < LEFT_M)
+        scans.append(int(ok[0]) if ok.size else len(e) + 1)
+        left.append(bool(ok.size))
+        inside_off.append(r["inside"][GLITCH_AT:][e >= LEFT_M])
+        err_after.append(e)
+    io = np.concatenate(inside_off) if inside_off else np.zeros(0, bool)
+    return {
+        "walks": len(scans),
+        "left_fraction": float(np.mean(left)) if left else None,
+        "scans_to_left_max": int(max(scans)) if scans else None,
+        "scans_to_left_mean": float(np.mean(scans)) if scans else None,
+        "scans_to_left": scans,
+        "off_scans": int(io.size),
+        "off_inside_95_ellipse": float(io.mean()) if io.size else None,
+        "mean_m": float(np.concatenate(err_after).mean()) if err_after else None,
+        "glitch_m": GLITCH_M,
+        "left_m": LEFT_M,
+    }
+
+
 def run_failure_modes(
     floor: int,
     n_particles: int,
@@ -546,6 +598,7 @@ def run_failure_modes(
     out = {
         "thinned": run_thinned(radio_map, test, names, n_particles, seed, opts),
         "wrong_wing": run_wrong_wing(radio_map, test, names, n_particles, seed, opts),
+        "glitch": run_glitch(radio_map, test, names, n_particles, seed, opts),
     }
     out["time_s"] = round(time.perf_counter() - t0, 3)
     return out
@@ -760,6 +813,15 @@ def _text(result: Mapping[str, Any]) -> str:
             f"{ww['left_fraction']:.2f} of walks, scans to leave max {ww['scans_to_left_max']}, "
             f"mean {ww['scans_to_left_mean']:.1f}; inside 95% while off "
             f"{'-' if io is None else f'{io:.2f}'} ({ww['off_scans']} scans)"
+        )
+        g = fm["glitch"]
+        io = g["off_inside_95_ellipse"]
+        lines.append(
+            f"{name.replace('floor', 'floor ')} odometry glitch ({g['walks']} walks, "
+            f"{g['glitch_m']} m before scan {GLITCH_AT}): left on {g['left_fraction']:.2f} of "
+            f"walks, scans to leave max {g['scans_to_left_max']}, mean "
+            f"{g['scans_to_left_mean']:.1f}; inside 95% while off "
+            f"{'-' if io is None else f'{io:.2f}'} ({g['off_scans']} scans)"
         )
     return "\n".join(lines)
 

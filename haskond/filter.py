@@ -87,7 +87,9 @@ class FilterOptions:
             ``recovery_gap_floor``; rate at least ``recovery_slow_rate``; the prior 0 +-
             ``recovery_gap_floor`` for the first ``recovery_prior_scans`` scans after a
             reset); from ``recovery_gap_lo`` to ``recovery_gap_hi`` standard deviations the
-            injected fraction rises linearly to ``recovery_max_fraction``.
+            injected fraction rises linearly to ``recovery_max_fraction``. A gap more than
+            ``recovery_learn_z`` standard deviations above the mean (None: ``recovery_gap_lo``)
+            teaches the statistics as an outlier (the mean creeps, the spread is kept).
         estimate: ``"cluster"`` (weighted mean of the strongest cluster) or ``"mean"``.
         cluster_cell_m: the cluster histogram's cell; the cluster is the particles within
             1.5 cells of its mode.
@@ -145,6 +147,7 @@ class FilterOptions:
     recovery_slow_rate: float = 0.05
     recovery_gap_floor: float = 0.75
     recovery_prior_scans: float = 5.0
+    recovery_learn_z: float | None = None
     ess_floor: float = 0.0
     estimate: Literal["cluster", "mean"] = "cluster"
     cluster_cell_m: float = 1.0
@@ -337,6 +340,7 @@ class ParticleFilter:
             slow_rate=fo.recovery_slow_rate,
             gap_floor=fo.recovery_gap_floor,
             prior_scans=fo.recovery_prior_scans,
+            learn_z=fo.recovery_learn_z,
             probe_floor=self.model.probe_floors
             if isinstance(self.model, FloorMeasurementModel)
             else None,

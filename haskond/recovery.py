@@ -59,6 +59,9 @@ class Recovery:
         prior_scans: scans after a reset judged against the prior before learning starts.
         probe_floor: on a map with floors, ``(P,)`` floor index of each probe: an injected
             particle takes its probe's floor (:meth:`inject`'s ``floor``).
+        learn_z: a gap more than this many standard deviations above the running mean is
+            an outlier for the statistics (the mean creeps by ``learn_z`` std, the spread
+            is kept); None: ``gap_lo``.
     """
 
     def __init__(
@@ -77,6 +80,7 @@ class Recovery:
         gap_floor: float = 0.75,
         prior_scans: float = 5.0,
         probe_floor: NDArray[np.intp] | None = None,
+        learn_z: float | None = None,
     ) -> None:
         if not gap_hi > gap_lo:
             raise ValueError("recovery_gap_hi must exceed recovery_gap_lo")
@@ -89,6 +93,9 @@ class Recovery:
         self.slow_rate = slow_rate
         self.gap_floor = gap_floor
         self.prior_scans = prior_scans
+        self.learn_z = gap_lo if learn_z is None else float(learn_z)
+        if not self.learn_z > 0.0:
+            raise ValueError("recovery_learn_z must be > 0")
         n_l = probe_xy_m.shape[0]
         self._probe_sum = np.zeros(n_l, F32)
         self._probe_w = np.empty(n_l, F32)
@@ -143,8 +150,8 @@ class Recovery:
         if learnt > 0:
             rate = max(self.slow_rate, 1.0 / (learnt + 1.0))
             d = g - self.mean
-            if d > self.gap_lo * std:  # an outlier: the mean creeps, the spread is kept
-                self.mean += rate * self.gap_lo * std
+            if d > self.learn_z * std:  # an outlier: the mean creeps, the spread is kept
+                self.mean += rate * self.learn_z * std
             else:
                 self.mean += rate * d
                 self.var += rate * ((1.0 - rate) * d * d - self.var)
