@@ -177,3 +177,31 @@ def test_the_jump_memory_widens_the_covariance_after_a_jump_and_forgets_it() -> 
     # afterwards it decays (halves per scan here) unless a larger jump comes
     later = extra[k + 1 :]
     assert later[-1] < 0.3 * extra[k]
+
+
+def test_a_wrong_lock_mid_walk_is_left_when_the_gap_statistics_learn_robustly() -> None:
+    """An odometry glitch (a phantom 8 m forward move before scan 10) carries a tracked
+    belief 9.5 m off on floor 5's test walk 7. By default the recovery learns the lost
+    spell's gaps as normal within 3-4 scans (they are under 4 standard deviations of the
+    statistics of 5 learnt scans), and the belief stays 5.5-9.5 m off for 20 scans;
+    with ``recovery_learn_z=3`` (opt-in, ``docs/filter.md``) the gaps above 3 standard
+    deviations only creep into the statistics, and it is left within 6 scans."""
+    radio_map, names, _ = floor5()
+    walk = rw.load("test", rw.FLOOR_DIRS[5])[6]
+    _, odom = walk_odometry(walk.xy_m, None)
+    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, recovery_learn_z=3.0)
+    th = float(headings(walk.xy_m)[0])
+    pf.reset_gaussian(float(walk.xy_m[0, 0]), float(walk.xy_m[0, 1]), th, START_COV)
+    errors = []
+    for k in range(10 + 8):
+        if k:
+            pf.predict(*(float(v) for v in odom[k - 1]))
+        if k == 10:
+            pf.predict(8.0, 0.0, 0.0)  # the glitch
+        row = walk.rss_dbm[k]
+        pf.update({names[j]: float(row[j]) for j in np.flatnonzero(~np.isnan(row))})
+        pose = pf.estimate()
+        errors.append(math.dist((pose.x, pose.y), walk.xy_m[k]))
+    assert errors[9] < LEFT_M  # tracking before the glitch
+    assert errors[10] > 8.0  # carried off
+    assert min(errors[10 : 10 + 7]) < LEFT_M, [round(e, 1) for e in errors[10:]]
