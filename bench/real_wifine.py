@@ -451,21 +451,30 @@ def run_thinned(
         err_after.append(r["errors"][after & scored])
         err_all.append(r["errors"][scored])
         inside_t.append(r["inside"][thin & scored])
-    jt, jn, et = np.concatenate(jump_t), np.concatenate(jump_n), np.concatenate(err_t)
+    jt, jn, et = (np.concatenate(a) for a in (jump_t, jump_n, err_t))
     return {
         "thinned_scans": int(jt.size),
-        "jump_max_m": float(jt.max()),
-        "jump_mean_m": float(jt.mean()),
-        "jump_p95_m": float(np.percentile(jt, 95)),
-        "untouched_jump_mean_m": float(jn.mean()),
-        "untouched_jump_p95_m": float(np.percentile(jn, 95)),
-        "thinned_mean_m": float(et.mean()),
-        "thinned_p95_m": float(np.percentile(et, 95)),
-        "thinned_inside_95_ellipse": float(np.concatenate(inside_t).mean()),
-        "after_mean_m": float(np.concatenate(err_after).mean()),
-        "mean_m": float(np.concatenate(err_all).mean()),
+        "jump_max_m": _fig(np.max, jt),
+        "jump_mean_m": _fig(np.mean, jt),
+        "jump_p95_m": _fig(_p95, jt),
+        "untouched_jump_mean_m": _fig(np.mean, jn),
+        "untouched_jump_p95_m": _fig(_p95, jn),
+        "thinned_mean_m": _fig(np.mean, et),
+        "thinned_p95_m": _fig(_p95, et),
+        "thinned_inside_95_ellipse": _fig(np.mean, np.concatenate(inside_t)),
+        "after_mean_m": _fig(np.mean, np.concatenate(err_after)),
+        "mean_m": _fig(np.mean, np.concatenate(err_all)),
         "keep": list(THIN_KEEP),
     }
+
+
+def _p95(a: np.ndarray) -> float:
+    return float(np.percentile(a, 95))
+
+
+def _fig(fn: Any, a: np.ndarray) -> float | None:
+    """``fn(a)`` as a float, None for no values (walks cut shorter than a stretch)."""
+    return float(fn(a)) if a.size else None
 
 
 def wrong_start(radio_map: Any, xy_m: np.ndarray) -> np.ndarray:
@@ -797,33 +806,30 @@ def _text(result: Mapping[str, Any]) -> str:
             f"{TARGET_SWITCH_SCANS} scans, mean <= {TARGET_MULTI_RATIO} x single-floor"
         )
     for name, fm in result.get("failure_modes", {}).items():
-        t, ww = fm["thinned"], fm["wrong_wing"]
+        t, ww, g = fm["thinned"], fm["wrong_wing"], fm["glitch"]
+        floor = name.replace("floor", "floor ")
         lines.append(
-            f"{name.replace('floor', 'floor ')} thinned ({t['thinned_scans']} scans kept to "
-            f"{t['keep']} APs): jump max {t['jump_max_m']:.2f} m, mean {t['jump_mean_m']:.2f} "
-            f"m, p95 {t['jump_p95_m']:.2f} m (untouched scans: mean "
-            f"{t['untouched_jump_mean_m']:.2f}, p95 {t['untouched_jump_p95_m']:.2f} m); error "
-            f"on them {t['thinned_mean_m']:.2f} m, after {t['after_mean_m']:.2f} m, all "
-            f"{t['mean_m']:.3f} m"
+            f"{floor} thinned ({t['thinned_scans']} scans kept to {t['keep']} APs): jump max "
+            f"{_m(t['jump_max_m'])}, mean {_m(t['jump_mean_m'])}, p95 {_m(t['jump_p95_m'])} "
+            f"(untouched scans: mean {_m(t['untouched_jump_mean_m'])}, p95 "
+            f"{_m(t['untouched_jump_p95_m'])}); error on them {_m(t['thinned_mean_m'])}, "
+            f"after {_m(t['after_mean_m'])}, all {_m(t['mean_m'])}"
         )
-        io = ww["off_inside_95_ellipse"]
-        lines.append(
-            f"{name.replace('floor', 'floor ')} wrong wing ({ww['walks']} walks, start "
-            f"{ww['start_offset_mean_m']:.1f} m off on average): left (< {ww['left_m']} m) on "
-            f"{ww['left_fraction']:.2f} of walks, scans to leave max {ww['scans_to_left_max']}, "
-            f"mean {ww['scans_to_left_mean']:.1f}; inside 95% while off "
-            f"{'-' if io is None else f'{io:.2f}'} ({ww['off_scans']} scans)"
-        )
-        g = fm["glitch"]
-        io = g["off_inside_95_ellipse"]
-        lines.append(
-            f"{name.replace('floor', 'floor ')} odometry glitch ({g['walks']} walks, "
-            f"{g['glitch_m']} m before scan {GLITCH_AT}): left on {g['left_fraction']:.2f} of "
-            f"walks, scans to leave max {g['scans_to_left_max']}, mean "
-            f"{g['scans_to_left_mean']:.1f}; inside 95% while off "
-            f"{'-' if io is None else f'{io:.2f}'} ({g['off_scans']} scans)"
-        )
+        for label, c in (("wrong wing", ww), (f"odometry glitch {GLITCH_M} m", g)):
+            if not c["walks"]:
+                continue
+            lines.append(
+                f"{floor} {label} ({c['walks']} walks): left (< {c['left_m']} m) on "
+                f"{c['left_fraction']:.2f} of walks, scans to leave max "
+                f"{c['scans_to_left_max']}, mean {c['scans_to_left_mean']:.1f}; inside 95% "
+                f"while off {_m(c['off_inside_95_ellipse'], '')} ({c['off_scans']} scans)"
+            )
     return "\n".join(lines)
+
+
+def _m(v: float | None, unit: str = " m") -> str:
+    """A figure for the text output: two decimals and ``unit``, ``-`` for None."""
+    return "-" if v is None else f"{v:.2f}{unit}"
 
 
 def main(argv: Sequence[str] | None = None) -> None:

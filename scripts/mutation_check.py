@@ -194,7 +194,7 @@ MUTATIONS = (
     Mutation(
         "recovery-outliers-learnt",
         "haskond/**/*.py",
-        r"if d > self\.gap_lo \* std:",
+        r"if d > self\.learn_z \* std:",
         "if False:",
         "the recovery trigger learns an outlying gap at full weight (a lost spell becomes normal)",
         (*RECOVERY_TESTS, *FILTER_TESTS),
