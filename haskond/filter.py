@@ -87,7 +87,9 @@ class FilterOptions:
             ``recovery_gap_floor``; rate at least ``recovery_slow_rate``; the prior 0 +-
             ``recovery_gap_floor`` for the first ``recovery_prior_scans`` scans after a
             reset); from ``recovery_gap_lo`` to ``recovery_gap_hi`` standard deviations the
-            injected fraction rises linearly to ``recovery_max_fraction``.
+            injected fraction rises linearly to ``recovery_max_fraction``. A gap more than
+            ``recovery_learn_z`` standard deviations above the mean (None: ``recovery_gap_lo``)
+            teaches the statistics as an outlier (the mean creeps, the spread is kept).
         estimate: ``"cluster"`` (weighted mean of the strongest cluster) or ``"mean"``.
         cluster_cell_m: the cluster histogram's cell; the cluster is the particles within
             1.5 cells of its mode.
@@ -101,6 +103,15 @@ class FilterOptions:
             landmarks has an error a particle cloud does not show (3.0, 4 and 0.10,
             calibrated for 95 % coverage on three real floors, ``docs/filter.md``; 1, 1
             and 0 in the paper preset).
+        cov_jump_factor, cov_jump_memory: a memory of the estimate's recent jumps widens
+            the pose covariance: the first estimate after each update measures its
+            displacement beyond the odometry's motion since the last such estimate, and
+            J = max(``cov_jump_memory`` x J, jump^2) (m^2) learns it;
+            ``cov_jump_factor`` x J is added to the x and y variances (``converged`` is then
+            judged on the widened ellipse). A jump means the estimate before or after it
+            was off by about that much, and a divergence the filter cannot avoid shows as
+            one (issue 16 §2); 0 (default for now) disables it: measured in
+            ``docs/filter.md``.
         converged_radius_m: the radius (m) ``converged`` promises: the reported 95 %
             ellipse fits in it; None: ``converged_radius_spacings`` x the median landmark
             spacing (the map's resolution sets what can be promised). ``converged`` also
@@ -136,12 +147,15 @@ class FilterOptions:
     recovery_slow_rate: float = 0.05
     recovery_gap_floor: float = 0.75
     recovery_prior_scans: float = 5.0
+    recovery_learn_z: float | None = None
     ess_floor: float = 0.0
     estimate: Literal["cluster", "mean"] = "cluster"
     cluster_cell_m: float = 1.0
     cov_spread_factor: float = 3.0
     cov_still_scans: int = 4
     cov_map_factor: float = 0.10
+    cov_jump_factor: float = 0.0
+    cov_jump_memory: float = 0.85
     converged_radius_m: float | None = None
     converged_radius_spacings: float = 4.0
     converged_weight: float = 0.9
@@ -182,6 +196,7 @@ class FilterStats:
     capped_updates: int = 0
     invalid_rss: int = 0
     duplicate_aps: int = 0
+    thin_scans: int = 0
 
 
 _FILTER_FIELDS = {f.name for f in fields(FilterOptions)}
@@ -244,6 +259,8 @@ class ParticleFilter:
             raise ValueError("cov_spread_factor must be > 0")
         if not fo.cov_map_factor >= 0:
             raise ValueError("cov_map_factor must be >= 0")
+        if not (fo.cov_jump_factor >= 0.0 and 0.0 <= fo.cov_jump_memory < 1.0):
+            raise ValueError("need cov_jump_factor >= 0 and 0 <= cov_jump_memory < 1")
         if fo.cov_still_scans < 1:
             raise ValueError("cov_still_scans must be >= 1")
         if not (0.0 <= fo.floor_switch_p <= 1.0 and 0.0 <= fo.floor_transition_p <= 1.0):
@@ -323,6 +340,7 @@ class ParticleFilter:
             slow_rate=fo.recovery_slow_rate,
             gap_floor=fo.recovery_gap_floor,
             prior_scans=fo.recovery_prior_scans,
+            learn_z=fo.recovery_learn_z,
             probe_floor=self.model.probe_floors
             if isinstance(self.model, FloorMeasurementModel)
             else None,
@@ -347,12 +365,17 @@ class ParticleFilter:
             converged_heading_r=fo.converged_heading_r,
         )
         self._last_log_evidence = 0.0
+        self._thin_expected = 0.0
         self._uniform = True
         self._travel_m = 0.0
         self._moved_m = 0.0
         self._still_m = 0.0
         self._still_scans = 0
         self._still_after_m = 0.5 * spacing_m
+        self._odo = [0.0, 0.0, 0.0]  # the odometry's own pose (m, m, rad), from predict
+        self._last_est: tuple[float, float, float, float, float, float] | None = None
+        self._jump_var_m2 = 0.0
+        self._jump_due = False  # an update since the last estimate: the jump memory learns
         # the floor of a one-floor map with floors; a map without floors: None
         self._only_floor = radio_map.floor_ids[0] if len(radio_map.floor_ids) == 1 else None
         self._floors: _Floors | None = _Floors(radio_map, n) if multi else None
@@ -486,6 +509,9 @@ class ParticleFilter:
         self._still_scans = 0
         self.estimator.reset()
         self.recovery.reset()
+        self._last_est = None
+        self._jump_var_m2 = 0.0
+        self._jump_due = False
         self._belief_ok = False
 
     def _clamp(self) -> None:
@@ -507,6 +533,12 @@ class ParticleFilter:
         self._travel_m += step_m
         self._moved_m += step_m
         self._still_m += step_m
+        if self.options.cov_jump_factor > 0.0:
+            o = self._odo
+            c, s = math.cos(o[2]), math.sin(o[2])
+            o[0] += c * dx_m - s * dy_m
+            o[1] += s * dx_m + c * dy_m
+            o[2] += dtheta_rad
         self.motion.apply(self._buf, dx_m, dy_m, dtheta_rad, self._rng)
         self._clamp()
         self._units_stale = True
@@ -551,6 +583,7 @@ class ParticleFilter:
             self.stats.no_common_ap += 1
             return False
         self.stats.updates += 1
+        self._jump_due = True
         if self._still_scans == 0 or self._still_m >= self._still_after_m:
             self._still_scans, self._still_m = 1, 0.0  # a new place: its own map error
         else:
@@ -566,11 +599,17 @@ class ParticleFilter:
         if self._units_stale:
             model.units_of(self._buf[:2])
             self._units_stale = False
+        thin = self._thin(k)
         if self._floors is not None and isinstance(model, FloorMeasurementModel):
             self._floors.switch(self._buf, self._rng, self.options)
-            ll_all = model.loglik(k, self._ll, self._floors.index)
+            ll_all = model.loglik(k, self._ll, self._floors.index, thin)
         else:
-            ll_all = model.loglik(k, self._ll)
+            ll_all = model.loglik(k, self._ll, heard_only=thin)
+        if thin:  # each AP weighs what it weighs in a full scan of the expected size
+            t = model.temper_for(k)
+            full = model.temper_for(max(k, math.ceil(self._thin_expected)))
+            if full < t:
+                np.multiply(ll_all, F32(full / t), out=ll_all)
         ll = ll_all[: self.n]
         w = self._w
         peak = float(np.maximum.reduce(ll))
@@ -609,6 +648,31 @@ class ParticleFilter:
             self._resample(inject)  # the resampler takes unnormalised weights
         else:
             np.multiply(w, float(1.0 / total), out=w)
+        return True
+
+    def _thin(self, k: int) -> bool:
+        """Whether a scan of ``k`` known APs is *thin*: fewer than ``thin_scan_fraction`` of
+        the APs a scan is expected to hear where the belief is (its weighted mean of the
+        detection model's expected count). Such a scan is scored on the RSS of its APs
+        alone: a truncated scan (a scanner that returned early, a blocked antenna) says
+        nothing about the APs it lacks, which would otherwise pull the belief towards the
+        places where little is heard; and tempered as a full scan of the expected size
+        would be, so each of its APs weighs what it weighs in a full scan."""
+        f = self.measurement_options.thin_scan_fraction
+        if f <= 0.0:
+            return False
+        w, model = self._w, self.model
+        total = float(np.add.reduce(w))
+        if isinstance(model, FloorMeasurementModel) and self._floors is not None:
+            expected = model.expected_at(w, total, self._floors.index)
+        elif isinstance(model, MeasurementModel):
+            expected = model.expected_at(w, total)
+        else:
+            return False
+        if k >= f * expected:
+            return False
+        self._thin_expected = expected
+        self.stats.thin_scans += 1
         return True
 
     def _capped_weights(self, ll: NDArray[np.float32]) -> float:
@@ -673,17 +737,47 @@ class ParticleFilter:
         floor's particles (``ess`` stays the whole set's)."""
         floors = self._floors
         if floors is None:
-            pose = self.estimator.estimate(
-                self._buf, self._w, self.ess, self._travel_m, self._still_scans
+            pose = self._widened(
+                self.estimator.estimate(
+                    self._buf, self._w, self.ess, self._travel_m, self._still_scans
+                )
             )
             self._belief_ok = pose.converged  # lets a converged belief teach the RSS offset
             return pose if self._only_floor is None else replace(pose, floor=self._only_floor)
         best, w_best = floors.majority(self._w)
-        pose = self.estimator.estimate(
-            self._buf, w_best, self.ess, self._travel_m, self._still_scans
+        pose = self._widened(
+            self.estimator.estimate(self._buf, w_best, self.ess, self._travel_m, self._still_scans)
         )
         self._belief_ok = pose.converged
         return replace(pose, floor=int(floors.ids[best]))
+
+    def _widened(self, pose: Pose) -> Pose:
+        """``pose`` with the jump memory (``cov_jump_factor``) on its x and y variances."""
+        factor = self.options.cov_jump_factor
+        if factor <= 0.0:
+            return pose
+        if self._jump_due:  # the first estimate after an update: measure its jump
+            self._jump_due = False
+            ox, oy, oth = self._odo
+            last, self._last_est = self._last_est, (pose.x, pose.y, pose.theta, ox, oy, oth)
+            if last is not None:
+                ex, ey, eth, lx, ly, lth = last
+                # the odometry's motion since the last estimate, in that estimate's frame
+                rot = eth - lth
+                c, s = math.cos(rot), math.sin(rot)
+                dx, dy = ox - lx, oy - ly
+                jx = pose.x - ex - (c * dx - s * dy)
+                jy = pose.y - ey - (s * dx + c * dy)
+                j = self.options.cov_jump_memory * self._jump_var_m2
+                self._jump_var_m2 = max(j, jx * jx + jy * jy)
+        if self._jump_var_m2 <= 0.0:
+            return pose
+        cov = np.array(pose.cov, dtype=np.float64)
+        extra = factor * self._jump_var_m2
+        cov[0, 0] += extra
+        cov[1, 1] += extra
+        converged = pose.converged and self.estimator.fits(cov)
+        return replace(pose, cov=cov, converged=converged)
 
 
 class _Floors:

@@ -194,7 +194,7 @@ MUTATIONS = (
     Mutation(
         "recovery-outliers-learnt",
         "haskond/**/*.py",
-        r"if d > self\.gap_lo \* std:",
+        r"if d > self\.learn_z \* std:",
         "if False:",
         "the recovery trigger learns an outlying gap at full weight (a lost spell becomes normal)",
         (*RECOVERY_TESTS, *FILTER_TESTS),
@@ -363,6 +363,23 @@ MUTATIONS = (
         "except BlockingIOError:",
         "a TLS event stream whose socket is full is dropped instead of keeping its backlog",
         ("tests/test_view.py",),
+    ),
+    # --- failure modes (issue 16 §1) ---
+    Mutation(
+        "thin-scan-keeps-misses",
+        "haskond/filter.py",
+        r"ll_all = model\.loglik\(k, self\._ll, heard_only=thin\)",
+        "ll_all = model.loglik(k, self._ll)",
+        "a thin scan scored with the detection terms of the APs it lacks",
+        ("tests/test_failure_modes.py",),
+    ),
+    Mutation(
+        "thin-scan-own-temper",
+        "haskond/filter.py",
+        r"if full < t:",
+        "if False:",
+        "a thin scan tempered by its own AP count, not as a full scan of the expected size",
+        ("tests/test_failure_modes.py",),
     ),
 )
 
