@@ -57,7 +57,7 @@ MAX_BACKLOG_BYTES = 1 << 20
 HEADER_TIMEOUT_S = 10.0
 BATCH_S = 0.1
 """Messages arriving within this are sent to the pages together (latency <= this)."""
-IDLE_POLL_S = 0.2
+IDLE_POLL_S = 1.0
 """With no messages, the pump wakes this often (broker reconnects, stop)."""
 RETRY_MS = 1000
 STATIC = {
@@ -73,6 +73,9 @@ IMAGE_TYPES = {
     ".svg": "image/svg+xml",
     ".webp": "image/webp",
 }
+
+
+_WAKE = ("", b"", 0.0)  # put into the inbox by stop(): not a message
 
 
 def static_files() -> dict[str, bytes]:
@@ -329,6 +332,8 @@ class ViewServer:
             except queue.Empty:
                 pass
             else:
+                if first is _WAKE:
+                    continue
                 # what arrives within BATCH_S goes out together: one wake-up and one write
                 # per client instead of one per message (CPU), at most BATCH_S later
                 self._stop.wait(BATCH_S)
@@ -357,6 +362,8 @@ class ViewServer:
 
     def stop(self) -> None:
         self._stop.set()
+        with contextlib.suppress(queue.Full):
+            self._inbox.put_nowait(_WAKE)  # the pump may be waiting for a message
         self.hub.close_all()
         self.httpd.shutdown()
         self.httpd.server_close()
