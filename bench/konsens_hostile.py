@@ -316,48 +316,85 @@ def run(args: Any, uri: str) -> dict[str, Any]:
             alone = good_run(link, args.agents, args.messages)
             alone["konsens_cpu_s"] = proc_cpu_s(proc.pid) - cpu
             log(f"alone: {alone}")
+            # what the same good traffic leaves behind, without an attack: the baseline of
+            # "no memory growth after they leave" (rss_mb_after is measured the same way)
+            time.sleep(args.release_s)
+            rss_alone = proc_rss_mb(proc.pid)
             # the hostile clients run in a process of their own: in this one they would
             # share the good clients' interpreter (GIL, TLS work) and slow the measuring side
-            t_bad = time.perf_counter()
-            nice = ["nice", "-n", str(args.hostile_nice)] if args.hostile_nice else []
-            child = subprocess.Popen(
-                [*nice, sys.executable, str(Path(__file__).resolve()), "--hostile-child", str(port),
-                 "--hostile", str(args.hostile), "--max-s", str(args.max_s),
-                 *(["--cert", str(cert)] if cert else [])],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-            )  # fmt: skip
-            assert child.stdin is not None and child.stdout is not None
-            try:
-                # the non-readers' bursts (answered until back-pressure stops them) are over
-                all_stuck = child.stdout.readline().strip() == "stuck"
-                burst_s = time.perf_counter() - t_bad
-                log(f"non-readers stuck: {all_stuck} after {burst_s:.1f} s")
-                time.sleep(args.settle_s)  # and what they queued is written; the rest hold on
-                fds_during = proc_conns(proc.pid, port)
-                child.stdin.write("mark\n")
-                child.stdin.flush()
-                at_start = json.loads(child.stdout.readline() or "{}")
-                cpu, cpu_bad = proc_cpu_s(proc.pid), proc_cpu_s(child.pid)
+            rss_rounds: list[float] = []
+            first: tuple[Any, ...] | None = None
+            for _ in range(args.rounds):  # more rounds: is what stays a plateau or a growth?
+                t_bad = time.perf_counter()
+                nice = ["nice", "-n", str(args.hostile_nice)] if args.hostile_nice else []
+                child = subprocess.Popen(
+                    [*nice, sys.executable, str(Path(__file__).resolve()), "--hostile-child",
+                     str(port), "--hostile", str(args.hostile), "--max-s", str(args.max_s),
+                     *(["--cert", str(cert)] if cert else [])],
+                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                )  # fmt: skip
+                assert child.stdin is not None and child.stdout is not None
                 try:
-                    under = good_run(link, args.agents, args.messages)
-                finally:
-                    rss_during = proc_rss_mb(proc.pid)
-                    under["konsens_cpu_s"] = proc_cpu_s(proc.pid) - cpu
-                    under["hostile_cpu_s"] = proc_cpu_s(child.pid) - cpu_bad
-                    child.stdin.write("stop\n")
+                    # the non-readers' bursts (answered until back-pressure stops them) are over
+                    all_stuck = child.stdout.readline().strip() == "stuck"
+                    burst_s = time.perf_counter() - t_bad
+                    log(f"non-readers stuck: {all_stuck} after {burst_s:.1f} s")
+                    time.sleep(args.settle_s)  # and what they queued is written; the rest hold on
+                    fds_during = proc_conns(proc.pid, port)
+                    child.stdin.write("mark\n")
                     child.stdin.flush()
-                log(f"under attack: {under}")
-                at_stop = json.loads(child.stdout.readline() or "{}")
-                child.wait(args.max_s + 10)
-            finally:
-                if child.poll() is None:
-                    child.kill()
-                    child.wait(30)
-            back = wait_until(lambda: proc_conns(proc.pid, port) <= fds0, args.max_s)
-            fds1, rss_gone = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
-            again = good_run(link, args.agents, args.messages)
-            time.sleep(args.release_s)  # KONSENS gives freed heap back (release_memory_s)
-            rss1 = proc_rss_mb(proc.pid)
+                    at_start = json.loads(child.stdout.readline() or "{}")
+                    cpu, cpu_bad = proc_cpu_s(proc.pid), proc_cpu_s(child.pid)
+                    try:
+                        under = good_run(link, args.agents, args.messages)
+                    finally:
+                        rss_during = proc_rss_mb(proc.pid)
+                        under["konsens_cpu_s"] = proc_cpu_s(proc.pid) - cpu
+                        under["hostile_cpu_s"] = proc_cpu_s(child.pid) - cpu_bad
+                        child.stdin.write("stop\n")
+                        child.stdin.flush()
+                    log(f"under attack: {under}")
+                    at_stop = json.loads(child.stdout.readline() or "{}")
+                    child.wait(args.max_s + 10)
+                finally:
+                    if child.poll() is None:
+                        child.kill()
+                        child.wait(30)
+                back = wait_until(lambda: proc_conns(proc.pid, port) <= fds0, args.max_s)
+                fds1, rss_gone = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
+                again = good_run(link, args.agents, args.messages)
+                time.sleep(args.release_s)  # KONSENS gives freed heap back (release_memory_s)
+                rss1 = proc_rss_mb(proc.pid)
+                rss_rounds.append(rss1)
+                if first is None:
+                    first = (
+                        under,
+                        again,
+                        all_stuck,
+                        burst_s,
+                        at_start,
+                        at_stop,
+                        fds_during,
+                        back,
+                        fds1,
+                        rss_during,
+                        rss_gone,
+                    )
+            assert first is not None
+            (
+                under,
+                again,
+                all_stuck,
+                burst_s,
+                at_start,
+                at_stop,
+                fds_during,
+                back,
+                fds1,
+                rss_during,
+                rss_gone,
+            ) = first
+            rss1 = rss_rounds[0]
         finally:
             proc.terminate()
             try:
@@ -402,9 +439,11 @@ def run(args: Any, uri: str) -> dict[str, Any]:
         "slots_after": fds1,
         "slots_back_to_baseline": back,
         "rss_mb_before": round(rss0, 1),
+        "rss_mb_after_alone": round(rss_alone, 1),
         "rss_mb_during": round(rss_during, 1),
         "rss_mb_when_gone": round(rss_gone, 1),  # as the last of them closed
         "rss_mb_after": round(rss1, 1),  # then a good run and --release-s later
+        "rss_mb_after_rounds": [round(v, 1) for v in rss_rounds],  # the same after each round
     }
 
 
@@ -447,7 +486,12 @@ def main() -> None:
         return
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, default=4, help="good clients")
-    p.add_argument("--messages", type=int, default=300, help="messages per good client")
+    p.add_argument(
+        "--messages",
+        type=int,
+        default=1500,
+        help="messages per good client (1500: about 5 s a phase)",
+    )
     p.add_argument("--hostile", type=int, default=50, help="hostile clients (4 kinds in turn)")
     p.add_argument("--settle-s", type=float, default=2.0,
                    help="after the non-readers are stuck, before measuring, s")  # fmt: skip
@@ -455,6 +499,9 @@ def main() -> None:
     p.add_argument("--plain", action="store_true", help="plain TCP instead of TLS")
     p.add_argument("--holdoff-s", type=float, default=1.0,
                    help="KONSENS holdoff_s (0: off, the loopback default)")  # fmt: skip
+    p.add_argument("--rounds", type=int, default=1,
+                   help="attacks one after the other on the same KONSENS (default 1; the "
+                   "figures are the first's, RSS is reported after each)")  # fmt: skip
     p.add_argument("--release-s", type=float, default=11.0,
                    help="after they left and a good run, before the last RSS, s")  # fmt: skip
     p.add_argument("--hostile-nice", type=int, default=0,
@@ -486,8 +533,9 @@ def main() -> None:
         f"\nconnections held before / during / after: "
         f"{r['slots_before']} / {r['slots_during']} / {r['slots_after']} (back to baseline: "
         f"{r['slots_back_to_baseline']})"
-        f"\nRSS MB before / during / as they left / after: {r['rss_mb_before']} / "
-        f"{r['rss_mb_during']} / {r['rss_mb_when_gone']} / {r['rss_mb_after']}"
+        f"\nRSS MB before / after the good run alone / during / as they left / after: "
+        f"{r['rss_mb_before']} / {r['rss_mb_after_alone']} / {r['rss_mb_during']} / "
+        f"{r['rss_mb_when_gone']} / {r['rss_mb_after']}"
     )
     emit(r, args.json, text)
 

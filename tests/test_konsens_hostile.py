@@ -756,7 +756,7 @@ def test_hostile_benchmark_runs_small() -> None:
     r = subprocess.run(
         [sys.executable, str(root / "bench" / "konsens_hostile.py"), "--agents", "1",
          "--messages", "10", "--hostile", "4", "--settle-s", "0.2", "--release-s", "0",
-         "--plain", "--json"],
+         "--rounds", "2", "--plain", "--json"],
         capture_output=True, text=True, timeout=300, env={**os.environ, "MONGODB_URI": ""},
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
@@ -764,5 +764,9 @@ def test_hostile_benchmark_runs_small() -> None:
     assert out["hostile"] == 4 and out["alone_messages_per_s"] > 0 and out["ratio"] > 0
     assert all(n >= 1 for n in out["hostile_connections"].values())
     assert set(out["hostile_connections_in_window"]) == set(out["hostile_connections"])
-    assert out["holdoff_s"] == 1.0 and out["rss_mb_after"] > 0
+    assert out["holdoff_s"] == 1.0 and out["rss_mb_after"] > 0 and out["rss_mb_after_alone"] > 0
+    assert (
+        len(out["rss_mb_after_rounds"]) == 2
+        and out["rss_mb_after_rounds"][0] == out["rss_mb_after"]
+    )
     assert out["slots_back_to_baseline"] is True
