@@ -294,6 +294,60 @@ def wait_until(cond: Any, max_s: float) -> bool:
     return False
 
 
+def attack_round(
+    args: Any, link: Link, proc: subprocess.Popen[str], port: int, cert: Path | None, fds0: int
+) -> dict[str, Any]:
+    """One attack on the running KONSENS ``proc``: the hostile clients in a process of
+    their own (in this one they would share the good clients' interpreter: GIL, TLS work),
+    a good run while they run, then, after they left, another good run and
+    ``--release-s``; what each figure of :func:`run` needs."""
+    t_bad = time.perf_counter()
+    nice = ["nice", "-n", str(args.hostile_nice)] if args.hostile_nice else []
+    child = subprocess.Popen(
+        [*nice, sys.executable, str(Path(__file__).resolve()), "--hostile-child",
+         str(port), "--hostile", str(args.hostile), "--max-s", str(args.max_s),
+         *(["--cert", str(cert)] if cert else [])],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert child.stdin is not None and child.stdout is not None
+    try:
+        # the non-readers' bursts (answered until back-pressure stops them) are over
+        all_stuck = child.stdout.readline().strip() == "stuck"
+        burst_s = time.perf_counter() - t_bad
+        log(f"non-readers stuck: {all_stuck} after {burst_s:.1f} s")
+        time.sleep(args.settle_s)  # and what they queued is written; the rest hold on
+        fds_during = proc_conns(proc.pid, port)
+        child.stdin.write("mark\n")
+        child.stdin.flush()
+        at_start = json.loads(child.stdout.readline() or "{}")
+        cpu, cpu_bad = proc_cpu_s(proc.pid), proc_cpu_s(child.pid)
+        try:
+            under = good_run(link, args.agents, args.messages)
+        finally:
+            rss_during = proc_rss_mb(proc.pid)
+            under["konsens_cpu_s"] = proc_cpu_s(proc.pid) - cpu
+            under["hostile_cpu_s"] = proc_cpu_s(child.pid) - cpu_bad
+            child.stdin.write("stop\n")
+            child.stdin.flush()
+        log(f"under attack: {under}")
+        at_stop = json.loads(child.stdout.readline() or "{}")
+        child.wait(args.max_s + 10)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(30)
+    back = wait_until(lambda: proc_conns(proc.pid, port) <= fds0, args.max_s)
+    fds1, rss_gone = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
+    again = good_run(link, args.agents, args.messages)
+    time.sleep(args.release_s)  # KONSENS gives freed heap back (release_memory_s)
+    rss1 = proc_rss_mb(proc.pid)
+    return {
+        "under": under, "again": again, "all_stuck": all_stuck, "burst_s": burst_s,
+        "at_start": at_start, "at_stop": at_stop, "fds_during": fds_during, "back": back,
+        "fds1": fds1, "rss_during": rss_during, "rss_gone": rss_gone, "rss_after": rss1,
+    }  # fmt: skip
+
+
 def run(args: Any, uri: str) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="konsens-hostile-") as tmp:
         conf = Path(tmp) / "konsens.toml"
@@ -320,81 +374,8 @@ def run(args: Any, uri: str) -> dict[str, Any]:
             # "no memory growth after they leave" (rss_mb_after is measured the same way)
             time.sleep(args.release_s)
             rss_alone = proc_rss_mb(proc.pid)
-            # the hostile clients run in a process of their own: in this one they would
-            # share the good clients' interpreter (GIL, TLS work) and slow the measuring side
-            rss_rounds: list[float] = []
-            first: tuple[Any, ...] | None = None
-            for _ in range(args.rounds):  # more rounds: is what stays a plateau or a growth?
-                t_bad = time.perf_counter()
-                nice = ["nice", "-n", str(args.hostile_nice)] if args.hostile_nice else []
-                child = subprocess.Popen(
-                    [*nice, sys.executable, str(Path(__file__).resolve()), "--hostile-child",
-                     str(port), "--hostile", str(args.hostile), "--max-s", str(args.max_s),
-                     *(["--cert", str(cert)] if cert else [])],
-                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                )  # fmt: skip
-                assert child.stdin is not None and child.stdout is not None
-                try:
-                    # the non-readers' bursts (answered until back-pressure stops them) are over
-                    all_stuck = child.stdout.readline().strip() == "stuck"
-                    burst_s = time.perf_counter() - t_bad
-                    log(f"non-readers stuck: {all_stuck} after {burst_s:.1f} s")
-                    time.sleep(args.settle_s)  # and what they queued is written; the rest hold on
-                    fds_during = proc_conns(proc.pid, port)
-                    child.stdin.write("mark\n")
-                    child.stdin.flush()
-                    at_start = json.loads(child.stdout.readline() or "{}")
-                    cpu, cpu_bad = proc_cpu_s(proc.pid), proc_cpu_s(child.pid)
-                    try:
-                        under = good_run(link, args.agents, args.messages)
-                    finally:
-                        rss_during = proc_rss_mb(proc.pid)
-                        under["konsens_cpu_s"] = proc_cpu_s(proc.pid) - cpu
-                        under["hostile_cpu_s"] = proc_cpu_s(child.pid) - cpu_bad
-                        child.stdin.write("stop\n")
-                        child.stdin.flush()
-                    log(f"under attack: {under}")
-                    at_stop = json.loads(child.stdout.readline() or "{}")
-                    child.wait(args.max_s + 10)
-                finally:
-                    if child.poll() is None:
-                        child.kill()
-                        child.wait(30)
-                back = wait_until(lambda: proc_conns(proc.pid, port) <= fds0, args.max_s)
-                fds1, rss_gone = proc_conns(proc.pid, port), proc_rss_mb(proc.pid)
-                again = good_run(link, args.agents, args.messages)
-                time.sleep(args.release_s)  # KONSENS gives freed heap back (release_memory_s)
-                rss1 = proc_rss_mb(proc.pid)
-                rss_rounds.append(rss1)
-                if first is None:
-                    first = (
-                        under,
-                        again,
-                        all_stuck,
-                        burst_s,
-                        at_start,
-                        at_stop,
-                        fds_during,
-                        back,
-                        fds1,
-                        rss_during,
-                        rss_gone,
-                    )
-            assert first is not None
-            (
-                under,
-                again,
-                all_stuck,
-                burst_s,
-                at_start,
-                at_stop,
-                fds_during,
-                back,
-                fds1,
-                rss_during,
-                rss_gone,
-            ) = first
-            rss1 = rss_rounds[0]
+            # more rounds: is what stays after an attack a plateau or a growth?
+            rounds = [attack_round(args, link, proc, port, cert, fds0) for _ in range(args.rounds)]
         finally:
             proc.terminate()
             try:
@@ -406,6 +387,8 @@ def run(args: Any, uri: str) -> dict[str, Any]:
 
             with pymongo.MongoClient(uri) as c:
                 c.drop_database(db)
+    first = rounds[0]
+    under, again, at_start, at_stop = (first[k] for k in ("under", "again", "at_start", "at_stop"))
     return {
         "agents": args.agents,
         "messages_per_agent": args.messages,
@@ -431,19 +414,21 @@ def run(args: Any, uri: str) -> dict[str, Any]:
         "hostile_open_at_window_start": at_start["open"],
         "holdoff_s": args.holdoff_s,
         "hostile_nice": args.hostile_nice,
-        "non_readers_stuck": all_stuck,
-        "non_reader_burst_s": round(burst_s, 2),
+        "non_readers_stuck": first["all_stuck"],
+        "non_reader_burst_s": round(first["burst_s"], 2),
         "settle_s": args.settle_s,
         "slots_before": fds0,
-        "slots_during": fds_during,
-        "slots_after": fds1,
-        "slots_back_to_baseline": back,
+        "slots_during": first["fds_during"],
+        "slots_after": first["fds1"],
+        "slots_back_to_baseline": first["back"],
         "rss_mb_before": round(rss0, 1),
         "rss_mb_after_alone": round(rss_alone, 1),
-        "rss_mb_during": round(rss_during, 1),
-        "rss_mb_when_gone": round(rss_gone, 1),  # as the last of them closed
-        "rss_mb_after": round(rss1, 1),  # then a good run and --release-s later
-        "rss_mb_after_rounds": [round(v, 1) for v in rss_rounds],  # the same after each round
+        "rss_mb_during": round(first["rss_during"], 1),
+        "rss_mb_when_gone": round(first["rss_gone"], 1),  # as the last of them closed
+        "rss_mb_after": round(first["rss_after"], 1),  # then a good run and --release-s later
+        "rss_mb_after_rounds": [
+            round(r["rss_after"], 1) for r in rounds
+        ],  # the same after each round
     }
 
 
@@ -508,6 +493,8 @@ def main() -> None:
                    help="nice of the hostile clients' process (0: as the rest)")  # fmt: skip
     p.add_argument("--mongo", help="MongoDB URI (default: start nx-27017 for the run)")
     args = p.parse_args()
+    if args.rounds < 1:
+        p.error(f"--rounds must be >= 1, not {args.rounds}")
     from realparts_mongo import MongoServer
 
     server = MongoServer(args.mongo, use_env=False) if args.mongo else MongoServer(use_env=False)
