@@ -376,6 +376,25 @@ def _vote(
     return med, n, total
 
 
+def _pooled(
+    weights: tuple[float, float],
+    scan_w: np.ndarray,
+    det_w: np.ndarray,
+    det_x: np.ndarray,
+    det_xx: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The exact and the robot scans' sums (first axis: exact, robot) pooled with
+    ``weights``: scan weight (L,), detection weight (L, A), mean and variance (L, A) dBm
+    (NaN where nothing was detected)."""
+    f_exact, f_robot = weights
+    pooled_scan_w = f_exact * scan_w[0] + f_robot * scan_w[1]
+    pooled_det_w = f_exact * det_w[0] + f_robot * det_w[1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (f_exact * det_x[0] + f_robot * det_x[1]) / pooled_det_w
+        var = np.maximum((f_exact * det_xx[0] + f_robot * det_xx[1]) / pooled_det_w - mean**2, 0.0)
+    return pooled_scan_w, pooled_det_w, mean, var
+
+
 def _choose_place(scans: list[PositionedScan], o: UpdateOptions) -> tuple[int | None, str | None]:
     if o.floor is not None or o.map_id is not None or not scans:
         return o.floor, o.map_id
@@ -550,13 +569,9 @@ def update_map(
     cover = np.count_nonzero(scan_w > 0, axis=1) / n_l  # [exact, robot]
     f_exact = 1.0 if cover[0] >= o.local_min_coverage else 0.0
     f_robot = o.robot_local_weight if cover[1] >= o.local_min_coverage else 0.0
-    local_scan_w = f_exact * scan_w[0] + f_robot * scan_w[1]  # (L,)
-    local_det_w = f_exact * det_w[0] + f_robot * det_w[1]  # (L, A)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        local_mean = (f_exact * det_x[0] + f_robot * det_x[1]) / local_det_w
-        local_var = np.maximum(
-            (f_exact * det_xx[0] + f_robot * det_xx[1]) / local_det_w - local_mean**2, 0.0
-        )
+    local_scan_w, local_det_w, local_mean, local_var = _pooled(
+        (f_exact, f_robot), scan_w, det_w, det_x, det_xx
+    )
     n0 = np.minimum(n_scans0, o.prior_scans_cap)  # (L,) prior evidence in scans
     c0 = rate0 * n0[:, None]  # prior detections (effective)
     seen = local_scan_w > 0
@@ -590,13 +605,10 @@ def update_map(
     # a robot's walk that covers the map gives new values their full weight (they have no
     # prior to disagree with), whatever robot_local_weight gives the known ones
     g_robot = 1.0 if cover[1] >= o.local_min_coverage else 0.0
-    new_scan_w = f_exact * scan_w[0] + g_robot * scan_w[1]  # (L,)
-    new_det_w = f_exact * det_w[0] + g_robot * det_w[1]  # (L, A)
+    new_scan_w, new_det_w, new_mean, new_var = _pooled(
+        (f_exact, g_robot), scan_w, det_w, det_x, det_xx
+    )
     with np.errstate(invalid="ignore", divide="ignore"):
-        new_mean = (f_exact * det_x[0] + g_robot * det_x[1]) / new_det_w
-        new_var = np.maximum(
-            (f_exact * det_xx[0] + g_robot * det_xx[1]) / new_det_w - new_mean**2, 0.0
-        )
         # the detection rate of a new value is its own evidence's, not diluted by the
         # prior's silence (the AP may not have existed then)
         new_rate = new_det_w / new_scan_w[:, None]
