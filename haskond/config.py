@@ -386,6 +386,7 @@ _OPTION_POSITIVE = frozenset(
         "converged_radius_spacings",
         "temper",
         "recovery_gap_floor",
+        "recovery_learn_z",
     ]
 )
 _OPTION_NON_NEGATIVE = frozenset(
@@ -399,6 +400,7 @@ _OPTION_NON_NEGATIVE = frozenset(
         "recovery_prior_scans",
         "detect_prior_scans",
         "converged_heading_after_m",
+        "cov_jump_factor",
     ]
 )
 _OPTION_FRACTION = frozenset(  # 0 ... 1
@@ -411,8 +413,10 @@ _OPTION_FRACTION = frozenset(  # 0 ... 1
         "converged_weight",
         "converged_support",
         "converged_heading_r",
+        "thin_scan_fraction",
     ]
 )
+_OPTION_BELOW_ONE = frozenset(["cov_jump_memory"])  # 0 ... 1, 1 excluded (a memory that decays)
 
 
 def _check_option_range(path: str, key: str, value: Any) -> None:
@@ -428,6 +432,8 @@ def _check_option_range(path: str, key: str, value: Any) -> None:
         raise ConfigError(f"{path}: {show(value)} must be >= 0")
     if key in _OPTION_FRACTION and not 0 <= value <= 1:
         raise ConfigError(f"{path}: {show(value)} must be in 0 ... 1")
+    if key in _OPTION_BELOW_ONE and not 0 <= value < 1:
+        raise ConfigError(f"{path}: {show(value)} must be >= 0 and < 1")
 
 
 @functools.cache

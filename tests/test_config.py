@@ -320,6 +320,11 @@ def _config(tmp_path: Path, extra: str = "", map_file: Path | str = MAP) -> str:
         ('[record]\nfile = "{tmp}"\n', "record.file: {tmp} is a directory"),
         ('[state]\ndir = "{tmp}/plain/sub"\n', "state.dir: the state directory {tmp}/plain"),
         ("[filter.options]\nsigma_dbm = -5.0\n", "filter.options.sigma_dbm: -5.0 must be > 0"),
+        # the options of issue 16: what the filter would refuse at start-up, refused here
+        ("[filter.options]\nthin_scan_fraction = -1.0\n", "thin_scan_fraction: -1.0 must be in 0"),
+        ("[filter.options]\ncov_jump_factor = -2.0\n", "cov_jump_factor: -2.0 must be >= 0"),
+        ("[filter.options]\ncov_jump_memory = 1.0\n", "cov_jump_memory: 1.0 must be >= 0 and < 1"),
+        ("[filter.options]\nrecovery_learn_z = -3.0\n", "recovery_learn_z: -3.0 must be > 0"),
         ("[filter.options]\nconverged_weight = 1.5\n", "converged_weight: 1.5 must be in 0"),
         (
             "[filter.options]\nsigma_min_dbm = 8.0\nsigma_max_dbm = 3.0\n",
