@@ -165,7 +165,8 @@ def limit_arenas(n: int = 2) -> bool:
 
 
 def release_memory() -> bool:
-    """Give freed heap back to the OS (glibc ``malloc_trim``); False where unavailable.
+    """Give freed heap back to the OS (glibc ``malloc_trim``); True when the trim ran (it
+    may have found nothing to give back), False where the C library has none.
 
     Building the measurement model allocates and frees tens of MB of temporaries; glibc
     keeps that heap mapped, so without a trim the daemon's RSS stays ~25 MB above what it
@@ -174,7 +175,7 @@ def release_memory() -> bool:
     import ctypes
 
     try:
-        libc = ctypes.CDLL("libc.so.6")
-        return bool(libc.malloc_trim(0))
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):
         return False
+    return True

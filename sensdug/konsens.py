@@ -37,8 +37,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
-import ctypes
-import functools
 import hmac
 import logging
 import socket
@@ -50,6 +48,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
+from haskond.service import release_memory
 from sensdug.config import KonsensConfig, parse_host_port
 from sensdug.protocol import (
     OVERLONG,
@@ -382,24 +381,6 @@ class HoldOff:
             del peers[addr]
 
 
-@functools.cache
-def _malloc_trim() -> Callable[[int], int] | None:
-    """glibc's ``malloc_trim``, None where the C library has none (musl, macOS)."""
-    try:
-        return ctypes.CDLL(None).malloc_trim  # type: ignore[no-any-return]
-    except (OSError, AttributeError):
-        return None
-
-
-def _trim_heap() -> bool:
-    """Give the C heap's free pages back to the OS; False where that is not possible."""
-    trim = _malloc_trim()
-    if trim is None:
-        return False
-    trim(0)
-    return True
-
-
 def _address(peer: object) -> str:
     """The host part of an accepted socket's peer (``(host, port, ...)``)."""
     return str(peer[0]) if isinstance(peer, tuple) and peer else str(peer)
@@ -509,14 +490,14 @@ class Konsens:
 
     async def _release_memory(self) -> None:
         """Every ``release_memory_s``, when connections or batches ended since the last
-        time, give the C heap's free pages back to the OS (:func:`_trim_heap`): what a burst
-        of connections allocated (TLS buffers, decoded documents, BSON of batches in the
-        writer threads) is freed at its end, but glibc keeps the pages; ~1 ms a call."""
+        time, give the C heap's free pages back to the OS (``release_memory``): what a
+        burst of connections allocated (TLS buffers, decoded documents, BSON of batches in
+        the writer threads) is freed at its end, but glibc keeps the pages; ~1 ms a call."""
         seen = (-1, -1)
         while True:
             await asyncio.sleep(self.cfg.release_memory_s)
             now = (self.stats.connections - self.stats.active, self.stats.batches)
-            if now != seen and _trim_heap():
+            if now != seen and release_memory():
                 self.stats.memory_releases += 1
             seen = now
 
