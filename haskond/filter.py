@@ -306,17 +306,22 @@ class ParticleFilter:
         self._in_scan = np.zeros(radio_map.n_aps, bool)
         if fo.rss_offset not in ("estimate", "off"):
             raise ValueError(f"rss_offset must be 'estimate' or 'off', got {fo.rss_offset!r}")
-        # the offset estimate reads one floor's model; on a map with floors it is not yet
-        # supported (an inert estimator keeps the update's code path the same)
-        single = getattr(self.model, "models", [self.model])[0]
-        if fo.rss_offset == "estimate" and single is not self.model:
-            raise ValueError("rss_offset='estimate' is not supported on a map with floors yet")
-        probe_units = single.units[n:]
+        model = self.model
+        if isinstance(model, FloorMeasurementModel):  # every floor's probes and units
+            probe_mu, probe_sigma = model.stacked_probe_tables()
+            unit_mu, unit_sigma = model.stacked_tables()
+        else:
+            probe_units = model.units[n:]
+            probe_mu, probe_sigma = (
+                model.expected_rss_dbm[probe_units],
+                model.sigma_dbm[probe_units],
+            )
+            unit_mu, unit_sigma = model.expected_rss_dbm, model.sigma_dbm
         self.offset_estimator = RssOffsetEstimator(
-            single.expected_rss_dbm[probe_units],
-            single.sigma_dbm[probe_units],
-            single.expected_rss_dbm,
-            single.sigma_dbm,
+            probe_mu,
+            probe_sigma,
+            unit_mu,
+            unit_sigma,
             enabled=fo.rss_offset == "estimate",
             nu=self.measurement_options.nu,
             k_eff=self.measurement_options.k_eff,
@@ -325,6 +330,7 @@ class ParticleFilter:
         self._belief_idx = np.linspace(0, n - 1, m).astype(np.intp)  # a fixed spread sample
         self._belief_units = np.empty(m, np.intp)
         self._belief_w = np.empty(m, F32)
+        self._belief_scratch = (np.empty(m, np.intp), np.empty(m, np.intp), np.empty(m, bool))
         self._belief_ok = False  # the last estimate was converged: its belief may teach
         spacing_m = radio_map.median_spacing_m()
         self.recovery = Recovery(
@@ -640,7 +646,12 @@ class ParticleFilter:
         inject = self._recovery_count(ll_all[self.n :])
         if offset.enabled and self._belief_ok and not inject:
             # a converged belief that explains the scan teaches the offset (unbiased)
-            model.particle_units.take(self._belief_idx, out=self._belief_units, mode="clip")
+            if self._floors is not None and isinstance(model, FloorMeasurementModel):
+                model.stacked_units(
+                    self._belief_idx, self._floors.index, self._belief_units, self._belief_scratch
+                )
+            else:
+                model.particle_units.take(self._belief_idx, out=self._belief_units, mode="clip")
             w.take(self._belief_idx, out=self._belief_w, mode="clip")
             offset.observe_belief(aps, raw, self._belief_units, self._belief_w)
         ess = total * total / float(np.dot(w, w))

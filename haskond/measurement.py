@@ -542,6 +542,44 @@ class FloorMeasurementModel:
         self.n_probes = int(self.probe_landmarks.shape[0])
         self._outs = [np.empty(n + m.n_probes, F32) for m in self.models]
         self._mask = np.empty(n, bool)
+        # every floor's units in one numbering, floor by floor (the receiver's RSS offset
+        # reads the expected RSS of a particle on its floor from one table)
+        self.unit_offsets = np.cumsum([0] + [m.n_units for m in self.models[:-1]]).astype(np.intp)
+
+    def stacked_tables(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Every floor's expected RSS and sigma (dBm, dB) stacked floor by floor:
+        ``(sum of the floors' units, A)`` each, in :meth:`stacked_units`' numbering."""
+        return (
+            np.concatenate([m.expected_rss_dbm for m in self.models]),
+            np.concatenate([m.sigma_dbm for m in self.models]),
+        )
+
+    def stacked_probe_tables(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The probes' expected RSS and sigma, ``(n_probes, A)``, in the probes' order."""
+        n = self.n
+        return (
+            np.concatenate([m.expected_rss_dbm[m.units[n:]] for m in self.models]),
+            np.concatenate([m.sigma_dbm[m.units[n:]] for m in self.models]),
+        )
+
+    def stacked_units(
+        self,
+        idx: NDArray[np.intp],
+        floor_index: NDArray[np.intp],
+        out: NDArray[np.intp],
+        scratch: tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.bool_]],
+    ) -> NDArray[np.intp]:
+        """The stacked unit (:meth:`stacked_tables`) of particles ``idx`` on their floors
+        (``floor_index`` of all particles, ``units_of`` current) into ``out``; ``scratch``:
+        two integer buffers and a boolean one of ``idx``'s length. No allocation."""
+        floors, units, on = scratch
+        floor_index.take(idx, out=floors, mode="clip")
+        for i, m in enumerate(self.models):
+            m.particle_units.take(idx, out=units, mode="clip")
+            np.add(units, self.unit_offsets[i], out=units)
+            np.equal(floors, i, out=on)
+            np.copyto(out, units, where=on)
+        return out
 
     def units_of(self, xy: NDArray[np.float32]) -> None:
         """Every floor model's units for positions ``xy`` ``(2, N)`` metres."""

@@ -10,6 +10,7 @@ import pytest
 from bench import real_uji, uji
 from bench.synthetic import observe, paper_world
 from haskond.filter import ParticleFilter
+from haskond.measurement import FloorMeasurementModel
 from haskond.messages import SavedPose, decode_saved, encode_saved
 from haskond.radiomap import RadioMap
 from haskond.rssoffset import RssOffsetEstimator
@@ -191,3 +192,53 @@ def test_a_map_swap_keeps_the_receivers_offset() -> None:
         loc.filter.set_rss_offset(5.5)
         loc.set_map(radio_map)
         assert loc.filter.rss_offset_db == expected
+
+
+# -- a map with floors: every floor's probes and units -------------------------------------
+
+
+def test_stacked_units_read_each_particle_on_its_own_floor() -> None:
+    """The offset's belief path reads a particle's expected RSS from one stacked table: the
+    row must be the particle's own floor's unit (floor 6 rows come after floor 5's)."""
+    from tests.test_floors import building
+
+    pf = ParticleFilter(building(), 40, seed=4, rss_offset="estimate")
+    model = pf.model
+    assert isinstance(model, FloorMeasurementModel)
+    pf.reset_uniform()  # particles over both floors
+    xy = pf._buf[:2]
+    model.units_of(xy)
+    floors = pf._floors.index
+    assert 0 < floors.sum() < 40  # both floors hold particles
+    idx = np.arange(40, dtype=np.intp)
+    out = np.empty(40, np.intp)
+    scratch = (np.empty(40, np.intp), np.empty(40, np.intp), np.empty(40, bool))
+    model.stacked_units(idx, floors, out, scratch)
+    mu, sigma = model.stacked_tables()
+    for i in range(40):
+        m = model.models[floors[i]]
+        unit = m.particle_units[i]
+        np.testing.assert_array_equal(mu[out[i]], m.expected_rss_dbm[unit])
+        np.testing.assert_array_equal(sigma[out[i]], m.sigma_dbm[unit])
+    probe_mu, _ = model.stacked_probe_tables()
+    assert probe_mu.shape == (model.n_probes, building().n_aps)
+
+
+def test_a_map_with_floors_estimates_the_offset_and_keeps_the_floor() -> None:
+    """Two floors, the robot on floor 6 reading 7 dB hot from the first scan, global start
+    over both floors: the offset is found, the floor and the place too."""
+    from tests.test_floors import building, scan_at
+
+    pf = ParticleFilter(building(), 1500, seed=2, rss_offset="estimate")
+    pf.reset_uniform()
+    path = [(1.0 + 6.0 * abs(math.sin(k / 12.0)), 1.5 + 3.0 * (k % 20) / 20.0) for k in range(80)]
+    errors = []
+    for k, (x, y) in enumerate(path):
+        if k:
+            pf.predict(x - path[k - 1][0], y - path[k - 1][1], 0.0)
+        pf.update({b: v + 7.0 for b, v in scan_at((x, y), 6).items()})
+        pose = pf.estimate()
+        errors.append(pose.error_m(x, y))
+    assert pf.rss_offset_db == pytest.approx(7.0, abs=1.5)
+    assert pose.floor == 6
+    assert np.mean(errors[-30:]) < 1.0
