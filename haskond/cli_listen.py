@@ -9,6 +9,7 @@ import argparse
 import sys
 from typing import Any
 
+from haskond import jsontext
 from haskond.cli_args import Subparsers, positive_int
 
 
@@ -99,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
             client_id=f"haskond-listen-{os.getpid()}",
             password=password,
             ca_file=args.ca_file or "",
-            subscriptions=((topics.pose, 0), (topics.status, 1)),
+            # status first: its retained availability is printed before any pose
+            subscriptions=((topics.status, 1), (topics.pose, 0)),
             on_message=on_message,
         ).start()
     except HaskondError as err:
@@ -123,9 +125,9 @@ def run(args: argparse.Namespace) -> int:
             except queue.Empty:
                 continue
             try:
-                msg = json.loads(payload)
-            except ValueError:
-                print(f"haskond listen: {topic}: not JSON", file=sys.stderr)
+                msg = jsontext.decode(payload)
+            except jsontext.JsonTextError as err:
+                print(f"haskond listen: {topic}: {err}", file=sys.stderr)
                 continue
             if not isinstance(msg, dict):
                 continue

@@ -18,6 +18,7 @@ import re
 from dataclasses import dataclass
 from typing import Any, Final
 
+from haskond import jsontext
 from haskond.wifi import Scan
 
 __all__ = [
@@ -124,13 +125,10 @@ def _invalid(detail: str, msg_id: str | None) -> ProtocolError:
     return ProtocolError("invalid", detail, msg_id)
 
 
-def _reject_constant(name: str) -> float:
-    raise ValueError(f"{name} is not JSON")
-
-
 def loads(line: bytes | str) -> Any:
-    """JSON of one line; NaN / Infinity are refused (ValueError), as on the wire."""
-    return json.loads(line, parse_constant=_reject_constant)
+    """JSON of one line; :class:`haskond.jsontext.JsonTextError` (a ValueError) for
+    anything else, NaN / Infinity included, as on the wire."""
+    return jsontext.decode(line, allow_nan=False)
 
 
 def message_to_dict(m: NodeMessage) -> dict[str, Any]:
@@ -172,8 +170,8 @@ def decode_ack(line: bytes | str) -> Ack:
     """Parse an ack line; raises :class:`ProtocolError` ("invalid") when it is not one."""
     try:
         d = loads(line)
-    except (ValueError, UnicodeDecodeError) as err:
-        raise _invalid(f"ack is not JSON: {str(err)[:120]}", None) from err
+    except jsontext.JsonTextError as err:
+        raise _invalid(f"ack is {err}", None) from None
     if not isinstance(d, dict) or not isinstance(d.get("ok"), bool) or "ack" not in d:
         raise _invalid("an ack is an object with 'ack' and boolean 'ok'", None)
     ack = d["ack"]

@@ -13,7 +13,6 @@ the map or not, what changed at which node and when (docs/map-maintenance.md).
 from __future__ import annotations
 
 import datetime
-import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -21,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from haskond import jsontext
 from haskond.errors import RadioMapError
 from haskond.radiomap import RadioMap, is_bssid, normalize_bssid
 
@@ -198,17 +198,9 @@ def read_changes(
 
 def _decode_line(line: str | bytes) -> Any:
     try:
-        text = line.decode("utf-8") if isinstance(line, bytes) else line
-        text.encode("utf-8")  # a str may hold lone surrogates
-    except UnicodeError as err:
-        raise ChangeFormatError(f"not UTF-8 text: {err.reason}") from None
-    try:
-        doc = json.loads(text)
-    except RecursionError:
-        raise ChangeFormatError("not JSON: nested too deeply") from None
-    except ValueError as err:
-        raise ChangeFormatError(f"not JSON: {str(err)[:80]}") from None
-    return doc
+        return jsontext.decode(line)
+    except jsontext.JsonTextError as err:
+        raise ChangeFormatError(str(err)) from None
 
 
 @dataclass(frozen=True, slots=True)

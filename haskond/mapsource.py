@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from haskond import jsontext
 from haskond.config import Config
 from haskond.configspec import redact_uri
 from haskond.errors import HaskondError, MapStoreError, RadioMapError
@@ -171,10 +172,10 @@ class MapCache:
     def load(self, cfg: Config) -> CachedMap | None:
         """The cached map of ``cfg``'s source, or None (none, another source's, unreadable)."""
         try:
-            doc = json.loads(self.path.read_text(encoding="utf-8"))
+            doc = jsontext.read(self.path)
         except FileNotFoundError:
             return None
-        except (OSError, ValueError, RecursionError) as err:
+        except (OSError, jsontext.JsonTextError) as err:
             log.warning("ignoring the map cache %s: %s", self.path, err)
             return None
         if not isinstance(doc, dict) or doc.get("format") != CACHE_FORMAT:

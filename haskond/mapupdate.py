@@ -49,7 +49,6 @@ node's robot readings before anything else.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -57,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from haskond import jsontext
 from haskond.errors import HaskondError, RadioMapError
 from haskond.konsenswire import NODE_ID
 from haskond.radiomap import RSS_MAX_DBM, RSS_MIN_DBM, RadioMap, is_bssid, normalize_bssid
@@ -217,10 +217,10 @@ def read_lines(
         if not line.strip():
             continue
         try:
-            doc = json.loads(line)
-        except (ValueError, RecursionError) as err:
+            doc = jsontext.decode(line)
+        except jsontext.JsonTextError as err:
             st.messages += 1
-            st.error(f"{where} {i}", f"not JSON: {str(err)[:80]}")
+            st.error(f"{where} {i}", str(err))
             continue
         out.extend(read_messages([doc], st, where=f"{where} {i}"))
     return out

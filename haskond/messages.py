@@ -15,6 +15,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from haskond import jsontext
 from haskond.pose import Pose
 
 FRAME_ID = "map"
@@ -198,23 +199,10 @@ def _decode_json(payload: bytes | str) -> Any:
     not UTF-8, lone surrogates, not JSON, nested too deeply)."""
     if len(payload) > MAX_INITIALPOSE_BYTES:
         raise MessageError(f"payload of {len(payload)} bytes is too large")
-    if isinstance(payload, bytes | bytearray):
-        try:
-            text = bytes(payload).decode("utf-8")
-        except UnicodeDecodeError as err:
-            raise MessageError(f"not UTF-8 text: {err.reason} at byte {err.start}") from None
-    else:
-        text = payload
     try:
-        text.encode("utf-8")
-    except UnicodeEncodeError:
-        raise MessageError("not UTF-8 text: lone surrogate") from None
-    try:
-        return json.loads(text)
-    except RecursionError:
-        raise MessageError("not JSON: nested too deeply") from None
-    except ValueError as err:
-        raise MessageError(f"not JSON: {err}") from None
+        return jsontext.decode(payload)
+    except jsontext.JsonTextError as err:
+        raise MessageError(str(err)) from None
 
 
 def parse_initial_pose(
@@ -296,9 +284,9 @@ def encode_saved(p: SavedPose) -> str:
 def decode_saved(text: str) -> SavedPose:
     """Inverse of :func:`encode_saved`; MessageError when it is not a valid state file."""
     try:
-        doc = json.loads(text)
-    except (ValueError, RecursionError) as err:
-        raise MessageError(f"not JSON: {type(err).__name__}: {err}") from None
+        doc = jsontext.decode(text)
+    except jsontext.JsonTextError as err:
+        raise MessageError(str(err)) from None
     if not isinstance(doc, dict) or doc.get("format") != STATE_FORMAT:
         raise MessageError(f"not a {STATE_FORMAT} file")
     if doc.get("version") != STATE_VERSION:

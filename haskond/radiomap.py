@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from haskond import jsontext
 from haskond.errors import RadioMapError
 
 FORMAT = "rfkon-radiomap"
@@ -548,13 +549,13 @@ class RadioMap:
     def load(cls, path: str | Path) -> RadioMap:
         """Read a JSON radio map. Raises :class:`RadioMapError` for a malformed file."""
         try:
-            doc = json.loads(Path(path).read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError) as err:
+            doc = jsontext.read(path)
+        except OSError as err:
             raise RadioMapError(f"{path}: cannot read: {err}") from err
-        except RecursionError:
-            raise RadioMapError(f"{path}: not valid JSON: nested too deeply") from None
-        except ValueError as err:  # JSONDecodeError, or an integer of over 4300 digits
-            raise RadioMapError(f"{path}: not valid JSON: {err}") from err
+        except jsontext.JsonTextError as err:
+            if err.kind == "utf8":
+                raise RadioMapError(f"{path}: cannot read: {err}") from None
+            raise RadioMapError(f"{path}: not valid JSON: {err.detail}") from None
         try:
             return cls.from_dict(doc)
         except RadioMapError as err:

@@ -27,6 +27,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from haskond import jsontext
+
 REQUEST_FILE = "reload-request"
 RESULT_FILE = "reload.json"
 DEFAULT_TIMEOUT_S = 50.0  # under the unit's TimeoutStartSec=60s, which bounds ExecReload=
@@ -131,8 +133,8 @@ def request_and_wait(state_dir: Path, pid: int, timeout_s: float) -> dict[str, A
 def _read_result(path: Path) -> dict[str, Any] | None:
     """``reload.json`` as a dict, or None while absent or not (yet) a JSON object."""
     try:
-        value = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        value = jsontext.read(path)
+    except (OSError, jsontext.JsonTextError):
         return None
     return value if isinstance(value, dict) else None
 

@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from typing import IO, Any
 
+from haskond import jsontext
 from haskond.errors import ConfigError, SessionLogError
 from haskond.events import DskBytes, Event, IwText, MapSwap, PoseReset, Truth
 from haskond.odometry import RobotGeometry
@@ -109,11 +110,9 @@ def encode_header(robot: RobotGeometry, created: str, meta: Mapping[str, Any] | 
 def decode_header(line: str | bytes) -> SessionHeader:
     """Parse and validate a header line; ``SessionLogError`` says what is wrong."""
     try:
-        obj = json.loads(line)
-    except RecursionError:
-        raise SessionLogError("header is not JSON: nested too deeply") from None
-    except ValueError as err:
-        raise SessionLogError(f"header is not JSON: {err}") from err
+        obj = jsontext.decode(line)
+    except jsontext.JsonTextError as err:
+        raise SessionLogError(f"header is {err}") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise SessionLogError(f"not an {FORMAT} log (header format is not {FORMAT!r})")
     version = obj.get("version")
@@ -193,11 +192,9 @@ def decode_line(line: str | bytes) -> Event:
     anything else that is wrong (the message says what, without a line number).
     """
     try:
-        obj = json.loads(line)
-    except RecursionError:
-        raise SessionLogError("not JSON: nested too deeply") from None
-    except ValueError as err:
-        raise SessionLogError(f"not JSON: {err}") from err
+        obj = jsontext.decode(line)
+    except jsontext.JsonTextError as err:
+        raise SessionLogError(str(err)) from None
     if not isinstance(obj, dict):
         raise SessionLogError("record is not a JSON object")
     src = obj.get("src")

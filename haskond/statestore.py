@@ -15,6 +15,7 @@ import threading
 from pathlib import Path
 from typing import Protocol
 
+from haskond import jsontext
 from haskond.messages import MessageError, SavedPose, decode_saved, encode_saved
 from haskond.service import release_memory
 
@@ -77,10 +78,10 @@ def read_saved(path: Path) -> SavedPose | None:
 def read_applied_initialpose(state_dir: Path) -> str | None:
     """The SHA-256 (hex) of the last initial pose applied, or None (absent or unreadable)."""
     try:
-        doc = json.loads((state_dir / INITIALPOSE_FILE).read_text(encoding="utf-8"))
+        doc = jsontext.read(state_dir / INITIALPOSE_FILE)
     except FileNotFoundError:
         return None
-    except (OSError, ValueError, RecursionError) as err:
+    except (OSError, jsontext.JsonTextError) as err:
         log.warning("ignoring %s: %s", state_dir / INITIALPOSE_FILE, err)
         return None
     sha = doc.get("sha256") if isinstance(doc, dict) else None
@@ -110,8 +111,8 @@ _HEX = frozenset("0123456789abcdefABCDEF")
 def read_reload_nonce(state_dir: Path) -> str | None:
     """The nonce of ``reload-request``, or None (absent, unreadable or not hex)."""
     try:
-        doc = json.loads((state_dir / RELOAD_REQUEST_FILE).read_text(encoding="utf-8"))
-    except (OSError, ValueError, RecursionError):
+        doc = jsontext.read(state_dir / RELOAD_REQUEST_FILE)
+    except (OSError, jsontext.JsonTextError):
         return None
     nonce = doc.get("nonce") if isinstance(doc, dict) else None
     if isinstance(nonce, str) and 0 < len(nonce) <= 128 and set(nonce) <= _HEX:

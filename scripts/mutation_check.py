@@ -381,6 +381,23 @@ MUTATIONS = (
         "a thin scan tempered by its own AP count, not as a full scan of the expected size",
         ("tests/test_failure_modes.py",),
     ),
+    # --- jsontext ---
+    Mutation(
+        "jsontext-recursion-escapes",
+        "haskond/jsontext.py",
+        r"except RecursionError:",
+        "except ZeroDivisionError:",
+        "a text nested too deeply escapes as a RecursionError",
+        ("tests/test_jsontext.py",),
+    ),
+    Mutation(
+        "jsontext-surrogate-kept",
+        "haskond/jsontext.py",
+        r'text\.encode\("utf-8"\)',
+        "pass",
+        "a str holding a lone surrogate decoded as if it were text",
+        ("tests/test_jsontext.py",),
+    ),
 )
 
 

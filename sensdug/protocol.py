@@ -302,8 +302,8 @@ def decode_line(
         doc = _loads(data.decode("utf-8"))
     except UnicodeDecodeError as err:
         raise _invalid(f"not UTF-8 at byte {err.start}", None) from err
-    except (ValueError, RecursionError) as err:
-        raise _invalid(f"not JSON: {str(err)[:120]}", None) from err
+    except ValueError as err:  # haskond.jsontext.JsonTextError: says what
+        raise _invalid(str(err), None) from err
     if not isinstance(doc, dict):
         raise _invalid(f"a message is a JSON object, not {type(doc).__name__}", None)
     # Raw UTF-8 cannot hold a surrogate (strict decoding above); only a \\u escape can.

@@ -9,7 +9,6 @@ loop feeds each pose record, then :meth:`ReplayOutputs.finish`).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import signal
 import sys
@@ -17,6 +16,8 @@ import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from haskond import jsontext
 
 if TYPE_CHECKING:
     from haskond.core import Localizer, PoseRecord
@@ -149,8 +150,8 @@ def add_replay_flags(r: argparse.ArgumentParser) -> None:
 
 def _read_json(path: str, what: str) -> Any:
     try:
-        return json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as err:
+        return jsontext.read(path)
+    except (OSError, jsontext.JsonTextError) as err:
         raise ViewSetupError(f"{what} {path}: cannot read: {err}") from None
 
 

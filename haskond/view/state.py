@@ -22,6 +22,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from haskond import jsontext
+
 CHI2_2D_95 = 5.991464547107979
 """chi² quantile of 2 degrees of freedom at 0.95: the 95 % ellipse is x^T C^-1 x = this."""
 MAX_PAYLOAD_BYTES = 1 << 20
@@ -82,8 +84,8 @@ def decode_json(payload: bytes) -> dict[str, Any]:
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise BadMessageError("too_large", f"{len(payload)} bytes")
     try:
-        doc = json.loads(payload)
-    except (ValueError, UnicodeDecodeError) as err:
+        doc = jsontext.decode(payload)
+    except jsontext.JsonTextError as err:
         raise BadMessageError("not_json", str(err)) from None
     if not isinstance(doc, dict):
         raise BadMessageError("not_object", f"a JSON {type(doc).__name__}, not an object")
