@@ -401,6 +401,7 @@ _OPTION_NON_NEGATIVE = frozenset(
         "detect_prior_scans",
         "converged_heading_after_m",
         "cov_jump_factor",
+        "cov_jump_allow",
     ]
 )
 _OPTION_FRACTION = frozenset(  # 0 ... 1

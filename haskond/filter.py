@@ -103,15 +103,19 @@ class FilterOptions:
             landmarks has an error a particle cloud does not show (3.0, 4 and 0.10,
             calibrated for 95 % coverage on three real floors, ``docs/filter.md``; 1, 1
             and 0 in the paper preset).
-        cov_jump_factor, cov_jump_memory: a memory of the estimate's recent jumps widens
-            the pose covariance: the first estimate after each update measures its
-            displacement beyond the odometry's motion since the last such estimate, and
-            J = max(``cov_jump_memory`` x J, jump^2) (m^2) learns it;
-            ``cov_jump_factor`` x J is added to the x and y variances (``converged`` is then
-            judged on the widened ellipse). A jump means the estimate before or after it
-            was off by about that much, and a divergence the filter cannot avoid shows as
-            one (issue 16 §2); 0 (default for now) disables it: measured in
-            ``docs/filter.md``.
+        cov_jump_factor, cov_jump_memory, cov_jump_allow: a memory of the estimate's
+            recent jumps widens the pose covariance: the first estimate after each update
+            measures its displacement beyond the odometry's motion since the last such
+            estimate; of its square, the part the last reported covariance does not
+            explain, jump^2 - ``cov_jump_allow`` x that covariance's variance along the
+            jump (at least 0), is learnt as J = max(``cov_jump_memory`` x J, part) (m^2),
+            and ``cov_jump_factor`` x J is added to the x and y variances (``converged``
+            is then judged on the widened ellipse). A jump beyond the reported spread means
+            the estimate before or after it was off by about that much, and a divergence
+            the filter cannot avoid shows as one (issue 16 §2). 1.0, 0.85 and 6 (about the
+            95 % ellipse: a tracked belief's ordinary jumps add nothing), chosen offline on
+            the real benches, seeds 0-2 (``bench/cov_calibration.py``, ``docs/filter.md``);
+            off (factor 0) in the paper preset. It never moves a particle or an estimate.
         converged_radius_m: the radius (m) ``converged`` promises: the reported 95 %
             ellipse fits in it; None: ``converged_radius_spacings`` x the median landmark
             spacing (the map's resolution sets what can be promised). ``converged`` also
@@ -154,8 +158,9 @@ class FilterOptions:
     cov_spread_factor: float = 3.0
     cov_still_scans: int = 4
     cov_map_factor: float = 0.10
-    cov_jump_factor: float = 0.0
+    cov_jump_factor: float = 1.0
     cov_jump_memory: float = 0.85
+    cov_jump_allow: float = 6.0
     converged_radius_m: float | None = None
     converged_radius_spacings: float = 4.0
     converged_weight: float = 0.9
@@ -179,6 +184,7 @@ class FilterOptions:
             cov_spread_factor=1.0,
             cov_still_scans=1,
             cov_map_factor=0.0,
+            cov_jump_factor=0.0,
         )
 
 
@@ -261,6 +267,8 @@ class ParticleFilter:
             raise ValueError("cov_map_factor must be >= 0")
         if not (fo.cov_jump_factor >= 0.0 and 0.0 <= fo.cov_jump_memory < 1.0):
             raise ValueError("need cov_jump_factor >= 0 and 0 <= cov_jump_memory < 1")
+        if not fo.cov_jump_allow >= 0.0:
+            raise ValueError("cov_jump_allow must be >= 0")
         if fo.cov_still_scans < 1:
             raise ValueError("cov_still_scans must be >= 1")
         if not (0.0 <= fo.floor_switch_p <= 1.0 and 0.0 <= fo.floor_transition_p <= 1.0):
@@ -376,6 +384,7 @@ class ParticleFilter:
         self._last_est: tuple[float, float, float, float, float, float] | None = None
         self._jump_var_m2 = 0.0
         self._jump_due = False  # an update since the last estimate: the jump memory learns
+        self._last_cov_xy = (0.0, 0.0, 0.0)  # that estimate's reported x-y covariance
         # the floor of a one-floor map with floors; a map without floors: None
         self._only_floor = radio_map.floor_ids[0] if len(radio_map.floor_ids) == 1 else None
         self._floors: _Floors | None = _Floors(radio_map, n) if multi else None
@@ -769,15 +778,44 @@ class ParticleFilter:
                 jx = pose.x - ex - (c * dx - s * dy)
                 jy = pose.y - ey - (s * dx + c * dy)
                 j = self.options.cov_jump_memory * self._jump_var_m2
-                self._jump_var_m2 = max(j, jx * jx + jy * jy)
+                self._jump_var_m2 = max(j, self._jump_excess_m2(jx, jy))
+            measured = True
+        else:
+            measured = False
         if self._jump_var_m2 <= 0.0:
+            if measured:
+                self._last_cov_xy = (
+                    float(pose.cov[0, 0]),
+                    float(pose.cov[0, 1]),
+                    float(pose.cov[1, 1]),
+                )
             return pose
         cov = np.array(pose.cov, dtype=np.float64)
         extra = factor * self._jump_var_m2
         cov[0, 0] += extra
         cov[1, 1] += extra
+        if measured:
+            self._last_cov_xy = (float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1]))
         converged = pose.converged and self.estimator.fits(cov)
         return replace(pose, cov=cov, converged=converged)
+
+    def _jump_excess_m2(self, jx: float, jy: float) -> float:
+        """The part of the squared jump ``(jx, jy)`` (m^2) the last reported covariance does
+        not explain: jump^2 - ``cov_jump_allow`` x that covariance's variance along the
+        jump, at least 0 (the whole jump^2 when ``cov_jump_allow`` is 0). Equivalently
+        jump^2 x (1 - allow / d2), d2 the jump's Mahalanobis distance^2 under it."""
+        j2 = jx * jx + jy * jy
+        allow = self.options.cov_jump_allow
+        if allow <= 0.0:
+            return j2
+        a, b, d = self._last_cov_xy
+        det = a * d - b * b
+        if not det > 0.0:
+            return j2
+        m2 = (d * jx * jx - 2.0 * b * jx * jy + a * jy * jy) / det
+        if not m2 > allow:
+            return 0.0
+        return j2 * (1.0 - allow / m2)
 
 
 class _Floors:

@@ -381,6 +381,40 @@ MUTATIONS = (
         "a thin scan tempered by its own AP count, not as a full scan of the expected size",
         ("tests/test_failure_modes.py",),
     ),
+    # --- covariance honesty (issue 16 §2) ---
+    Mutation(
+        "cov-jump-off-by-default",
+        "haskond/filter.py",
+        r"cov_jump_factor: float = [0-9.]+",
+        "cov_jump_factor: float = 0.0",
+        "the jump memory off by default: a divergence is reported with the particles' spread",
+        ("tests/test_cov_honesty.py",),
+    ),
+    Mutation(
+        "cov-jump-whole-jump",
+        "haskond/filter.py",
+        r"allow = self\.options\.cov_jump_allow",
+        "allow = 0.0",
+        "every jump counted whole, also the part the reported spread already allows",
+        ("tests/test_cov_honesty.py",),
+    ),
+    Mutation(
+        "cov-jump-no-memory",
+        "haskond/filter.py",
+        r"j = self\.options\.cov_jump_memory \* self\._jump_var_m2",
+        "j = 0.0",
+        "a jump widens only the scan it is made on, not the divergence that follows it",
+        ("tests/test_cov_honesty.py",),
+    ),
+    Mutation(
+        "cov-jump-allow-unwidened",
+        "haskond/filter.py",
+        r"self\._last_cov_xy = \(float\(cov\[0, 0\]\), float\(cov\[0, 1\]\), "
+        r"float\(cov\[1, 1\]\)\)",
+        "pass",
+        "a jump judged against a stale covariance, not the last reported (widened) one",
+        ("tests/test_cov_honesty.py",),
+    ),
 )
 
 

@@ -158,7 +158,7 @@ def test_the_jump_memory_widens_the_covariance_after_a_jump_and_forgets_it() -> 
     wrong = lm[int(np.argmin(np.where(d >= 6.0, d, np.inf)))]
     runs = []
     for factor in (0.0, 1.0):
-        pf = start(wrong, cov_jump_factor=factor, cov_jump_memory=0.5)
+        pf = start(wrong, cov_jump_factor=factor, cov_jump_memory=0.5, cov_jump_allow=0.0)
         poses = []
         for k in range(8):
             step(pf, k)
