@@ -18,14 +18,20 @@ judged offline). The benches pair each scored pose with its truth (``_inside_95`
 ``score`` applies each rule of ``RULES`` to the cache and prints per case and seed the
 fraction of scored scans whose truth lies in the rule's 95 % ellipse and the
 ``converged_fraction``; ``worst_miss`` is the largest distance of a figure outside the band
-0.90-0.97 (0 when every figure is inside). Rule ``current`` is the filter's own reported
-covariance, recorded (a check: it equals the benches' figures).
+0.90-0.97 (0 when every figure is inside). Rules: ``current``, the covariance the filter
+reported when the cache was recorded; ``default``, the filter's rule with the constants of
+``FilterOptions`` (equal to ``current`` on a cache recorded with the default options);
+``no_jump``, the same without the jump memory (before issue 16 §2); ``whole_jump``, the
+opt-in rule before it (every jump counted whole, spread factor 1.6). ``--search`` also
+scores the grid ``SEARCH`` around the defaults and prints the best ten.
 
-    python bench/cov_calibration.py [--seeds 0 1 2] [--cache /tmp/cov_cal]
-        [--filter-opt K=V ...] [--rerecord] [--rules current jump ...] [--json]
+    OMP_NUM_THREADS=1 nice -n 5 python bench/cov_calibration.py [--seeds 0 1 2]
+        [--cache /tmp/cov_cal] [--parts wifine rides uji] [--filter-opt K=V ...]
+        [--rerecord] [--rules current default no_jump whole_jump] [--search] [--json]
 
-Missing caches (one per seed, particles and filter options) are recorded first:
-``OMP_NUM_THREADS=1 nice -n 5``; the WiFine cases at 5,000 particles take most of it.
+Missing caches (one per seed, part, particles and filter options) are recorded first:
+about 5 CPU minutes a seed, most of it the WiFine cases at 5,000 particles. After a change
+of the filter that moves particles (e.g. ``k_eff``), record again (``--rerecord``).
 """
 
 from __future__ import annotations
