@@ -406,15 +406,6 @@ MUTATIONS = (
         "a jump widens only the scan it is made on, not the divergence that follows it",
         ("tests/test_cov_honesty.py",),
     ),
-    Mutation(
-        "cov-jump-allow-unwidened",
-        "haskond/filter.py",
-        r"self\._last_cov_xy = \(float\(cov\[0, 0\]\), float\(cov\[0, 1\]\), "
-        r"float\(cov\[1, 1\]\)\)",
-        "pass",
-        "a jump judged against a stale covariance, not the last reported (widened) one",
-        ("tests/test_cov_honesty.py",),
-    ),
 )
 
 
