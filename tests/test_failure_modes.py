@@ -148,9 +148,11 @@ def test_a_wrong_lock_is_left_and_widens_the_covariance(min_offset_m: float | No
 
 
 def test_the_jump_memory_widens_the_covariance_after_a_jump_and_forgets_it() -> None:
-    """``cov_jump_factor`` (opt-in): leaving a 6 m wrong lock is a jump of the estimate
-    beyond the odometry; the x and y variances grow by about its square, then the memory
-    decays by ``cov_jump_memory`` per scan. The belief itself is the same with and
+    """``cov_jump_factor`` with every jump counted whole (``cov_jump_allow=0``; the default
+    counts only what the reported spread does not explain, and this lock's 6 m offset lay
+    along a corridor the reported covariance already spanned): leaving it is a jump of the
+    estimate beyond the odometry; the x and y variances grow by about its square, then the
+    memory decays by ``cov_jump_memory`` per scan. The belief itself is the same with and
     without it (same seed: the same particles and estimates)."""
     radio_map, _, walk = floor5()
     lm = np.asarray(radio_map.positions)
