@@ -398,6 +398,31 @@ MUTATIONS = (
         "a str holding a lone surrogate decoded as if it were text",
         ("tests/test_jsontext.py",),
     ),
+    # --- covariance honesty (issue 16 §2) ---
+    Mutation(
+        "cov-jump-off-by-default",
+        "haskond/filter.py",
+        r"cov_jump_factor: float = [0-9.]+",
+        "cov_jump_factor: float = 0.0",
+        "the jump memory off by default: a divergence is reported with the particles' spread",
+        ("tests/test_cov_honesty.py",),
+    ),
+    Mutation(
+        "cov-jump-whole-jump",
+        "haskond/filter.py",
+        r"allow = self\.options\.cov_jump_allow",
+        "allow = 0.0",
+        "every jump counted whole, also the part the reported spread already allows",
+        ("tests/test_cov_honesty.py",),
+    ),
+    Mutation(
+        "cov-jump-no-memory",
+        "haskond/filter.py",
+        r"j = self\.options\.cov_jump_memory \* self\._jump_var_m2",
+        "j = 0.0",
+        "a jump widens only the scan it is made on, not the divergence that follows it",
+        ("tests/test_cov_honesty.py",),
+    ),
 )
 
 
