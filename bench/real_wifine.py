@@ -52,7 +52,14 @@ Protocol (``bench/data/wifine_floor5/README.md``, issue 9):
   scans against the untouched ones, and the errors (``run_thinned``). ``wrong_wing``, every
   test walk started with the whole belief on the other wing (``wrong_start``); the scans
   until the error is below ``LEFT_M`` and the coverage of the reported ellipse while it is
-  not (``run_wrong_wing``).
+  not (``run_wrong_wing``). ``glitch``, every test walk longer than ``GLITCH_AT`` + 5 scans
+  started on the truth with a phantom ``GLITCH_M`` forward odometry move before scan
+  ``GLITCH_AT`` (``run_glitch``). ``sparse_start``, every test walk that gets ``HOLE_M``
+  from its start, started globally on a map without the landmarks within ``HOLE_M`` of its
+  first position (a place the survey did not cover; the full map's bounds): the errors
+  while in that hole, the scans from leaving it until the error is below ``LEFT_M``, the
+  ellipse's coverage while off, and the fraction of the hole's scans that are confidently
+  wrong (error ``LEFT_M`` or more outside the 95 % ellipse; ``run_sparse_start``).
 
 Seeds: walk ``w``'s filter and odometry noise derive from ``--seed`` with
 ``numpy.random.SeedSequence([seed, w, stream])``.
@@ -108,6 +115,7 @@ WRONG_COV = (1.0, 1.0, 0.05)  # its pose covariance (m^2, m^2, rad^2): a confide
 LEFT_M = 3.0  # a wrong lock is left once the error is below this
 GLITCH_AT = 10  # the odometry glitch of the glitch case: before this scan ...
 GLITCH_M = 8.0  # ... a phantom forward move of this length
+HOLE_M = 6.0  # sparse start: the map's landmarks within this of the walk's start removed
 _STREAM_FILTER = 1
 _STREAM_ODOM = 2
 
@@ -586,6 +594,84 @@ def run_glitch(
     }
 
 
+def holed_map(samples: tuple[np.ndarray, np.ndarray], radio_map: Any, xy_m: np.ndarray) -> Any:
+    """The map of ``samples`` (cell positions, rss: ``cell_samples``) without its landmarks
+    within ``HOLE_M`` of ``xy_m`` (a place the survey did not cover), with ``radio_map``'s
+    bounds (the robot can still be there)."""
+    from haskond.radiomap import RadioMap
+
+    pos, rss = samples
+    keep = np.hypot(pos[:, 0] - xy_m[0], pos[:, 1] - xy_m[1]) >= HOLE_M
+    return RadioMap.from_samples(
+        pos[keep], bssids(rss.shape[1]), rss[keep], bounds=radio_map.bounds
+    )
+
+
+def hole_span(xy_m: np.ndarray) -> int:
+    """The scans of a walk (from its first) before its truth is first ``HOLE_M`` or more
+    from its start: the part of the walk spent in the hole of ``holed_map``."""
+    d = np.hypot(xy_m[:, 0] - xy_m[0, 0], xy_m[:, 1] - xy_m[0, 1])
+    out = np.flatnonzero(d >= HOLE_M)
+    return int(out[0]) if out.size else len(xy_m)
+
+
+def run_sparse_start(
+    samples: tuple[np.ndarray, np.ndarray],
+    radio_map: Any,
+    test: Sequence[Walk],
+    names: Sequence[str],
+    n_particles: int,
+    seed: int,
+    opts: Mapping[str, Any],
+) -> dict[str, Any]:
+    """Every test walk that leaves its start by ``HOLE_M``, started globally (uniform) on
+    a map without the landmarks within ``HOLE_M`` of its first position (``holed_map``):
+    the errors while the walk is in that hole (``hole_span``), the scans from its leaving
+    until the error is below ``LEFT_M`` (0: at once; the rest of the walk + 1 when never),
+    the ellipse's coverage while it is not (in the hole and after); ``hole_confident_wrong``:
+    the fraction of the hole's scans whose error is ``LEFT_M`` or more *and* whose 95 %
+    ellipse misses the truth (a confident wrong lock), ``hole_converged_wrong`` the same for
+    the ``converged`` flag."""
+    scans, left, inside_off, err_hole, err_all, conf_wrong, conv_wrong = [], [], [], [], [], [], []
+    removed = []
+    for w_i, walk in enumerate(test):
+        h = hole_span(walk.xy_m)
+        if h >= len(walk.xy_m):
+            continue
+        holed = holed_map(samples, radio_map, walk.xy_m[0])
+        removed.append(len(radio_map.positions) - len(holed.positions))
+        r = run_walk(holed, walk, names, n_particles, seed, w_i, opts)
+        e = r["errors"]
+        off = e >= LEFT_M
+        ok = np.flatnonzero(~off[h:])
+        scans.append(int(ok[0]) if ok.size else len(e) - h + 1)
+        left.append(bool(ok.size))
+        inside_off.append(r["inside"][off])
+        err_hole.append(e[:h])
+        err_all.append(e)
+        conf_wrong.append(off[:h] & ~r["inside"][:h])
+        conv_wrong.append(off[:h] & r["converged"][:h])
+    io = np.concatenate(inside_off) if inside_off else np.zeros(0, bool)
+    cat = lambda a: np.concatenate(a) if a else np.zeros(0)  # noqa: E731
+    return {
+        "walks": len(scans),
+        "hole_m": HOLE_M,
+        "removed_landmarks_mean": float(np.mean(removed)) if removed else None,
+        "hole_scans": int(cat(err_hole).size),
+        "hole_mean_m": _fig(np.mean, cat(err_hole)),
+        "hole_confident_wrong": _fig(np.mean, cat(conf_wrong)),
+        "hole_converged_wrong": _fig(np.mean, cat(conv_wrong)),
+        "left_fraction": float(np.mean(left)) if left else None,
+        "scans_to_left_max": int(max(scans)) if scans else None,
+        "scans_to_left_mean": float(np.mean(scans)) if scans else None,
+        "scans_to_left": scans,
+        "off_scans": int(io.size),
+        "off_inside_95_ellipse": float(io.mean()) if io.size else None,
+        "mean_m": _fig(np.mean, cat(err_all)),
+        "left_m": LEFT_M,
+    }
+
+
 def run_failure_modes(
     floor: int,
     n_particles: int,
@@ -594,8 +680,9 @@ def run_failure_modes(
     max_walks: int | None,
     max_scans: int | None,
 ) -> dict[str, Any]:
-    """Floor ``floor``'s full-survey map and test walks: the ``thinned`` and ``wrong_wing``
-    cases (issue 16 §1, near-empty scans and wrong locks)."""
+    """Floor ``floor``'s full-survey map and test walks: the ``thinned``, ``wrong_wing``,
+    ``glitch`` and ``sparse_start`` cases (issue 16 §1, near-empty scans, wrong locks and a
+    start the survey did not cover)."""
     from haskond.radiomap import RadioMap
 
     t0 = time.perf_counter()
@@ -608,6 +695,9 @@ def run_failure_modes(
         "thinned": run_thinned(radio_map, test, names, n_particles, seed, opts),
         "wrong_wing": run_wrong_wing(radio_map, test, names, n_particles, seed, opts),
         "glitch": run_glitch(radio_map, test, names, n_particles, seed, opts),
+        "sparse_start": run_sparse_start(
+            (pos, rss), radio_map, test, names, n_particles, seed, opts
+        ),
     }
     out["time_s"] = round(time.perf_counter() - t0, 3)
     return out
@@ -806,7 +896,7 @@ def _text(result: Mapping[str, Any]) -> str:
             f"{TARGET_SWITCH_SCANS} scans, mean <= {TARGET_MULTI_RATIO} x single-floor"
         )
     for name, fm in result.get("failure_modes", {}).items():
-        t, ww, g = fm["thinned"], fm["wrong_wing"], fm["glitch"]
+        t, ww, g, ss = fm["thinned"], fm["wrong_wing"], fm["glitch"], fm["sparse_start"]
         floor = name.replace("floor", "floor ")
         lines.append(
             f"{floor} thinned ({t['thinned_scans']} scans kept to {t['keep']} APs): jump max "
@@ -823,6 +913,17 @@ def _text(result: Mapping[str, Any]) -> str:
                 f"{c['left_fraction']:.2f} of walks, scans to leave max "
                 f"{c['scans_to_left_max']}, mean {c['scans_to_left_mean']:.1f}; inside 95% "
                 f"while off {_m(c['off_inside_95_ellipse'], '')} ({c['off_scans']} scans)"
+            )
+        if ss["walks"]:
+            lines.append(
+                f"{floor} sparse start ({ss['walks']} walks, landmarks within {HOLE_M} m of "
+                f"the start removed, {ss['removed_landmarks_mean']:.1f} on average): in the "
+                f"hole ({ss['hole_scans']} scans) mean {_m(ss['hole_mean_m'])}, confidently "
+                f"wrong {_m(ss['hole_confident_wrong'], '')}, converged and wrong "
+                f"{_m(ss['hole_converged_wrong'], '')}; after it within {LEFT_M} m in max "
+                f"{ss['scans_to_left_max']}, mean {ss['scans_to_left_mean']:.1f} scans; "
+                f"inside 95% while off {_m(ss['off_inside_95_ellipse'], '')}; all "
+                f"{_m(ss['mean_m'])}"
             )
     return "\n".join(lines)
 

@@ -90,6 +90,10 @@ class FilterOptions:
             injected fraction rises linearly to ``recovery_max_fraction``. A gap more than
             ``recovery_learn_z`` standard deviations above the mean (None: ``recovery_gap_lo``)
             teaches the statistics as an outlier (the mean creeps, the spread is kept).
+            ``recovery_drop_z`` (None: off): when the belief's log evidence drops more
+            than that many standard deviations below its running mean, the trigger uses
+            the larger of that statistic and a robust one of the gap (clipped at
+            ``recovery_clip_z`` std), so a lost spell is not learnt as normal.
         estimate: ``"cluster"`` (weighted mean of the strongest cluster) or ``"mean"``.
         cluster_cell_m: the cluster histogram's cell; the cluster is the particles within
             1.5 cells of its mode.
@@ -148,6 +152,8 @@ class FilterOptions:
     recovery_gap_floor: float = 0.75
     recovery_prior_scans: float = 5.0
     recovery_learn_z: float | None = None
+    recovery_drop_z: float | None = None
+    recovery_clip_z: float = 1.5
     ess_floor: float = 0.0
     estimate: Literal["cluster", "mean"] = "cluster"
     cluster_cell_m: float = 1.0
@@ -341,6 +347,8 @@ class ParticleFilter:
             gap_floor=fo.recovery_gap_floor,
             prior_scans=fo.recovery_prior_scans,
             learn_z=fo.recovery_learn_z,
+            drop_z=fo.recovery_drop_z,
+            clip_z=fo.recovery_clip_z,
             probe_floor=self.model.probe_floors
             if isinstance(self.model, FloorMeasurementModel)
             else None,

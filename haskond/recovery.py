@@ -23,6 +23,27 @@ as augmented MCL compares short- and long-term averages of the measurement likel
 * ``z = (gap - mean) / max(std, gap_floor)``: from ``z = gap_lo`` to ``gap_hi`` the
   injected fraction rises linearly to ``max_fraction``.
 
+A lost spell in a walk in progress (an odometry glitch after the prior phase) is learnt as
+normal by those statistics before it reaches the trigger, but a correct belief's gap has a
+heavy tail too (UJI floor 5: runs of 10-17 nats over 30 scans with the belief 0.4-1.4 m
+from the truth, where a landmark 4-7 m away fits the scans better than the map's field at
+the truth), so a more sensitive gap statistic alone pulls correct beliefs off. What tells
+them apart is *why* the gap is high: in a lost spell the belief's own log evidence falls
+below what it has been (the best landmark stays where it was), in the heavy tail a
+landmark fits unusually well and the belief's evidence is as usual. With ``drop_z`` set
+(opt-in), after the prior phase:
+
+* a running mean and spread of the belief's log evidence per scan (from the first scan
+  after a reset, rate at least ``slow_rate``; a drop beyond ``clip_z`` std is learnt as
+  that much, so a lost spell's low evidence is learnt only slowly) gives the *drop*
+  ``(mean - log_evidence) / max(std, gap_floor)``;
+* a second, robust statistic of the gap (its mean and spread learnt from the gap clipped
+  at ``clip_z`` std above the mean, both of them: one high gap moves them by at most
+  ``clip_z`` std) gives ``z_robust``;
+* when the drop exceeds ``drop_z`` and ``z`` does not reach ``gap_lo``, the trigger uses
+  ``max(z, z_robust)`` (an extra trigger: where the plain statistic fires it alone sets
+  the count).
+
 :meth:`Recovery.inject` replaces that many particles (at fixed random slots) by draws
 around probe landmarks in proportion to their likelihood of the recent scans, keeping their
 headings. All buffers are allocated in ``__init__``.
@@ -62,6 +83,9 @@ class Recovery:
         learn_z: a gap more than this many standard deviations above the running mean is
             an outlier for the statistics (the mean creeps by ``learn_z`` std, the spread
             is kept); None: ``gap_lo``.
+        drop_z: the evidence drop (std) above which the robust gap statistic is used
+            (module docstring); None: off.
+        clip_z: the clip (std) of the robust gap statistic and of the evidence's drops.
     """
 
     def __init__(
@@ -81,6 +105,8 @@ class Recovery:
         prior_scans: float = 5.0,
         probe_floor: NDArray[np.intp] | None = None,
         learn_z: float | None = None,
+        drop_z: float | None = None,
+        clip_z: float = 1.5,
     ) -> None:
         if not gap_hi > gap_lo:
             raise ValueError("recovery_gap_hi must exceed recovery_gap_lo")
@@ -96,6 +122,10 @@ class Recovery:
         self.learn_z = gap_lo if learn_z is None else float(learn_z)
         if not self.learn_z > 0.0:
             raise ValueError("recovery_learn_z must be > 0")
+        self.drop_z = None if drop_z is None else float(drop_z)
+        self.clip_z = float(clip_z)
+        if not self.clip_z > 0.0:
+            raise ValueError("recovery_clip_z must be > 0")
         n_l = probe_xy_m.shape[0]
         self._probe_sum = np.zeros(n_l, F32)
         self._probe_w = np.empty(n_l, F32)
@@ -124,7 +154,12 @@ class Recovery:
         self.fast = 0.0
         self.mean = 0.0
         self.var = self.gap_floor**2
-        self.z = 0.0  # the last scan's calibrated statistic
+        self.z = 0.0  # the last scan's calibrated statistic (the one the trigger used)
+        self.r_mean = 0.0  # the robust gap statistic (drop_z)
+        self.r_var = self.gap_floor**2
+        self.ev_mean = 0.0  # the belief's log evidence per scan (drop_z)
+        self.ev_var = 0.0
+        self.drop = 0.0  # the last scan's evidence drop (std)
 
     def count(self, probe_ll: NDArray[np.float32], log_evidence: float, moved_m: float) -> int:
         """How many particles to re-seed, given this scan's (tempered) log-likelihood at
@@ -155,6 +190,8 @@ class Recovery:
             else:
                 self.mean += rate * d
                 self.var += rate * ((1.0 - rate) * d * d - self.var)
+        if self.drop_z is not None:
+            z = self._robust(g, float(log_evidence), z, learnt)
         frac = (z - self.gap_lo) / (self.gap_hi - self.gap_lo)
         count = int(min(1.0, frac) * self.max_count) if frac > 0.0 else 0
         if count:
@@ -162,6 +199,35 @@ class Recovery:
             np.subtract(acc, best, out=pw)
             np.exp(pw, out=pw)
         return count
+
+    def _robust(self, g: float, ev: float, z: float, learnt: float) -> float:
+        """The evidence-drop test (``drop_z``): learn the evidence's and the robust gap's
+        statistics from this scan; returns the statistic the trigger uses."""
+        clip, floor = self.clip_z, self.gap_floor
+        # the evidence per scan, learnt from the first scan after a reset
+        rate = max(self.slow_rate, 1.0 / self.scans)
+        ev_std = max(math.sqrt(self.ev_var), floor)
+        drop = (self.ev_mean - ev) / ev_std if self.scans > 1 else 0.0
+        d = ev - self.ev_mean if self.scans > 1 else ev
+        if self.scans > 1 and d < -clip * ev_std:
+            d = -clip * ev_std
+        self.ev_mean += rate * d
+        if self.scans > 1:
+            self.ev_var += rate * ((1.0 - rate) * d * d - self.ev_var)
+        r_std = max(math.sqrt(self.r_var), floor)
+        z_r = (g - self.r_mean) / r_std
+        if learnt > 0:  # the robust gap, learnt after the prior phase like the plain one
+            rate = max(self.slow_rate, 1.0 / (learnt + 1.0))
+            d = min(g - self.r_mean, clip * r_std)
+            self.r_mean += rate * d
+            self.r_var += rate * ((1.0 - rate) * d * d - self.r_var)
+        else:
+            drop = 0.0
+        self.drop = drop
+        # an extra trigger: where the plain statistic fires, it decides the count alone
+        if z <= self.gap_lo and drop > self.drop_z and z_r > z:  # type: ignore[operator]
+            self.z = z = z_r
+        return z
 
     def inject(
         self,
