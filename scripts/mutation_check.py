@@ -381,6 +381,23 @@ MUTATIONS = (
         "a thin scan tempered by its own AP count, not as a full scan of the expected size",
         ("tests/test_failure_modes.py",),
     ),
+    # --- rec ---
+    Mutation(
+        "recovery-evidence-drop-ignored",
+        "haskond/recovery.py",
+        r"if z <= self\.gap_lo and drop > self\.drop_z and z_r > z:",
+        "if False:",
+        "the evidence-drop trigger (recovery_drop_z) never takes over from the plain gap",
+        ("tests/test_failure_modes.py",),
+    ),
+    Mutation(
+        "recovery-never-fires",
+        "haskond/recovery.py",
+        r"if not self\.enabled or self\.max_count == 0:",
+        "if True:",
+        "sensor resetting never injects (a start the survey did not cover is locked onto)",
+        ("tests/test_failure_modes.py",),
+    ),
 )
 
 

@@ -205,3 +205,82 @@ def test_a_wrong_lock_mid_walk_is_left_when_the_gap_statistics_learn_robustly() 
     assert errors[9] < LEFT_M  # tracking before the glitch
     assert errors[10] > 8.0  # carried off
     assert min(errors[10 : 10 + 7]) < LEFT_M, [round(e, 1) for e in errors[10:]]
+
+
+def test_a_wrong_lock_mid_walk_is_left_when_the_belief_s_evidence_drops() -> None:
+    """The same glitch as above with ``recovery_drop_z=3`` (opt-in, ``docs/filter.md``).
+    The glitch moves the belief where the scans fit it worse than they fitted the tracked
+    belief: its log evidence drops more than 3 standard deviations below its running mean
+    (the best landmark, near the truth, fits as before), so the robust gap statistic (not
+    the plain one, which does not reach 4 here) fires on the glitch scan itself, and the
+    lock is left within 5 scans (by default: still 5.5-9.5 m off 20 scans later)."""
+    radio_map, names, _ = floor5()
+    walk = rw.load("test", rw.FLOOR_DIRS[5])[6]
+    _, odom = walk_odometry(walk.xy_m, None)
+    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, recovery_drop_z=3.0)
+    th = float(headings(walk.xy_m)[0])
+    pf.reset_gaussian(float(walk.xy_m[0, 0]), float(walk.xy_m[0, 1]), th, START_COV)
+    errors, injected = [], []
+    for k in range(10 + 10):
+        if k:
+            pf.predict(*(float(v) for v in odom[k - 1]))
+        if k == 10:
+            pf.predict(8.0, 0.0, 0.0)  # the glitch
+        row = walk.rss_dbm[k]
+        before = pf.stats.injected
+        pf.update({names[j]: float(row[j]) for j in np.flatnonzero(~np.isnan(row))})
+        injected.append(pf.stats.injected - before)
+        if k == 10:
+            assert pf.recovery.drop > 3.0  # the belief's evidence fell
+        pose = pf.estimate()
+        errors.append(math.dist((pose.x, pose.y), walk.xy_m[k]))
+    assert errors[9] < LEFT_M  # tracking before the glitch, with no injection
+    assert not any(injected[5:10])
+    assert errors[10] > 8.0  # carried off ...
+    assert injected[10] > 0  # ... and found on that scan
+    assert min(errors[10 : 10 + 6]) < LEFT_M, [round(e, 1) for e in errors[10:]]
+    assert max(errors[10 + 6 :]) < LEFT_M  # and it stays left
+
+
+SPARSE_WALK = 9  # floor 5's 10th test walk: 6 scans within HOLE_M (6 m) of its start
+
+
+def test_a_start_the_survey_did_not_cover_is_not_locked_onto_confidently() -> None:
+    """Floor 5's test walk 10 started globally on the map without the 11 landmarks within
+    6 m of its start (``bench.real_wifine.holed_map``, the ``sparse_start`` case). In the
+    hole no place of the map explains the scans as well as the landmarks do elsewhere:
+    the best landmarks (the nearest ones left, 6-8 m off) keep outscoring the belief, the
+    recovery keeps re-seeding around them (its prior phase) and the cloud stays wide, so
+    the estimate is 6-8 m off but its 95 % ellipse holds the truth on every scan there and
+    it never claims ``converged``; once the walk is out of the hole the scans fit the
+    landmarks there and the belief is within 3 m within 2 scans. With ``recovery="off"``
+    the cloud shrinks onto the wrong place (1-2 m spread, 6.5-6.9 m off) and is still 5 m
+    off 6 scans after the hole."""
+    radio_map, names, _ = floor5()
+    d = rw.FLOOR_DIRS[5]
+    pos, rss, _ = rw.cell_samples(rw.load("train", d))
+    walk = rw.load("test", d)[SPARSE_WALK]
+    holed = rw.holed_map((pos, rss), radio_map, walk.xy_m[0])
+    assert len(radio_map.positions) - len(holed.positions) >= 10
+    h = rw.hole_span(walk.xy_m)
+    assert h == 6
+    _, odom = walk_odometry(walk.xy_m, None)
+    pf = ParticleFilter(holed, PARTICLES, seed=SEED)
+    pf.reset_uniform()
+    errors, inside, converged = [], [], []
+    for k in range(h + 6):
+        if k:
+            pf.predict(*(float(v) for v in odom[k - 1]))
+        row = walk.rss_dbm[k]
+        pf.update({names[j]: float(row[j]) for j in np.flatnonzero(~np.isnan(row))})
+        pose = pf.estimate()
+        errors.append(math.dist((pose.x, pose.y), walk.xy_m[k]))
+        inside.append(rw._inside_95(pose, *walk.xy_m[k]))
+        converged.append(pose.converged)
+    wrong = [e >= LEFT_M for e in errors[:h]]
+    assert sum(wrong) >= 4  # the hole is real: the map cannot place the robot there
+    for k in range(h):  # ... and the belief says so
+        assert inside[k] or not wrong[k], f"scan {k}: {errors[k]:.1f} m off, outside the ellipse"
+        assert not (converged[k] and wrong[k]), f"scan {k}: converged {errors[k]:.1f} m off"
+    assert min(errors[h : h + 2]) < LEFT_M, [round(e, 1) for e in errors]
+    assert max(errors[h + 2 :]) < LEFT_M
