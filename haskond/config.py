@@ -387,6 +387,8 @@ _OPTION_POSITIVE = frozenset(
         "temper",
         "recovery_gap_floor",
         "recovery_learn_z",
+        "recovery_drop_z",
+        "recovery_clip_z",
     ]
 )
 _OPTION_NON_NEGATIVE = frozenset(

@@ -183,13 +183,14 @@ def test_a_wrong_lock_mid_walk_is_left_when_the_gap_statistics_learn_robustly() 
     """An odometry glitch (a phantom 8 m forward move before scan 10) carries a tracked
     belief 9.5 m off on floor 5's test walk 7. By default the recovery learns the lost
     spell's gaps as normal within 3-4 scans (they are under 4 standard deviations of the
-    statistics of 5 learnt scans), and the belief stays 5.5-9.5 m off for 20 scans;
-    with ``recovery_learn_z=3`` (opt-in, ``docs/filter.md``) the gaps above 3 standard
-    deviations only creep into the statistics, and it is left within 6 scans."""
+    statistics of 5 learnt scans), and with ``recovery_drop_z=None`` the belief stays
+    5.5-9.5 m off for 20 scans; with ``recovery_learn_z=3`` (opt-in, ``docs/filter.md``)
+    the gaps above 3 standard deviations only creep into the statistics, and it is left
+    within 6 scans (the evidence-drop trigger off here, to test this one alone)."""
     radio_map, names, _ = floor5()
     walk = rw.load("test", rw.FLOOR_DIRS[5])[6]
     _, odom = walk_odometry(walk.xy_m, None)
-    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, recovery_learn_z=3.0)
+    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, recovery_learn_z=3.0, recovery_drop_z=None)
     th = float(headings(walk.xy_m)[0])
     pf.reset_gaussian(float(walk.xy_m[0, 0]), float(walk.xy_m[0, 1]), th, START_COV)
     errors = []
@@ -208,16 +209,17 @@ def test_a_wrong_lock_mid_walk_is_left_when_the_gap_statistics_learn_robustly() 
 
 
 def test_a_wrong_lock_mid_walk_is_left_when_the_belief_s_evidence_drops() -> None:
-    """The same glitch as above with ``recovery_drop_z=3`` (opt-in, ``docs/filter.md``).
+    """The same glitch as above with the default ``recovery_drop_z=3`` (``docs/filter.md``).
     The glitch moves the belief where the scans fit it worse than they fitted the tracked
     belief: its log evidence drops more than 3 standard deviations below its running mean
     (the best landmark, near the truth, fits as before), so the robust gap statistic (not
     the plain one, which does not reach 4 here) fires on the glitch scan itself, and the
-    lock is left within 5 scans (by default: still 5.5-9.5 m off 20 scans later)."""
+    lock is left within 5 scans (with ``recovery_drop_z=None``, the previous default: still
+    5.5-9.5 m off 20 scans later)."""
     radio_map, names, _ = floor5()
     walk = rw.load("test", rw.FLOOR_DIRS[5])[6]
     _, odom = walk_odometry(walk.xy_m, None)
-    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, recovery_drop_z=3.0)
+    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED)
     th = float(headings(walk.xy_m)[0])
     pf.reset_gaussian(float(walk.xy_m[0, 0]), float(walk.xy_m[0, 1]), th, START_COV)
     errors, injected = [], []
