@@ -152,7 +152,7 @@ class FilterOptions:
     recovery_gap_floor: float = 0.75
     recovery_prior_scans: float = 5.0
     recovery_learn_z: float | None = None
-    recovery_drop_z: float | None = 3.0
+    recovery_drop_z: float | None = None
     recovery_clip_z: float = 1.5
     ess_floor: float = 0.0
     estimate: Literal["cluster", "mean"] = "cluster"

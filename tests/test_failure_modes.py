@@ -209,17 +209,17 @@ def test_a_wrong_lock_mid_walk_is_left_when_the_gap_statistics_learn_robustly() 
 
 
 def test_a_wrong_lock_mid_walk_is_left_when_the_belief_s_evidence_drops() -> None:
-    """The same glitch as above with the default ``recovery_drop_z=3`` (``docs/filter.md``).
+    """The same glitch as above with ``recovery_drop_z=3`` (opt-in, ``docs/filter.md``).
     The glitch moves the belief where the scans fit it worse than they fitted the tracked
     belief: its log evidence drops more than 3 standard deviations below its running mean
     (the best landmark, near the truth, fits as before), so the robust gap statistic (not
     the plain one, which does not reach 4 here) fires on the glitch scan itself, and the
-    lock is left within 5 scans (with ``recovery_drop_z=None``, the previous default: still
-    5.5-9.5 m off 20 scans later)."""
+    lock is left within 5 scans (by default, ``recovery_drop_z=None``: still 5.5-9.5 m off
+    20 scans later)."""
     radio_map, names, _ = floor5()
     walk = rw.load("test", rw.FLOOR_DIRS[5])[6]
     _, odom = walk_odometry(walk.xy_m, None)
-    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED)
+    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, recovery_drop_z=3.0)
     th = float(headings(walk.xy_m)[0])
     pf.reset_gaussian(float(walk.xy_m[0, 0]), float(walk.xy_m[0, 1]), th, START_COV)
     errors, injected = [], []

@@ -62,4 +62,30 @@ def test_failure_modes_part_end_to_end() -> None:
         assert w["walks"] == 1 and len(w["scans_to_left"]) == 1
         assert w["start_offset_mean_m"] >= rw.WRONG_MIN_M
         assert g["walks"] == 1 and g["glitch_m"] == rw.GLITCH_M
+        ss = block["sparse_start"]
+        assert ss["walks"] <= 1 and len(ss["scans_to_left"]) == ss["walks"]
+        if ss["walks"]:  # the walk got HOLE_M from its start within its 20 scans
+            assert ss["hole_scans"] >= 1 and ss["removed_landmarks_mean"] >= 1
+            assert 0.0 <= ss["hole_confident_wrong"] <= 1.0
     assert "floor5" not in result  # the other parts did not run
+
+
+def test_hole_span_counts_the_scans_before_the_walk_is_hole_m_from_its_start() -> None:
+    xy = np.array([[0.0, 0.0], [2.0, 0.0], [5.9, 0.0], [rw.HOLE_M, 0.0], [1.0, 0.0]])
+    assert rw.hole_span(xy) == 3  # scans 0-2 in the hole; scan 3 is HOLE_M away
+    assert rw.hole_span(xy[:3]) == 3  # never leaves: the whole walk
+
+
+def test_holed_map_drops_the_landmarks_near_the_start_and_keeps_the_bounds() -> None:
+    from haskond.radiomap import RadioMap
+
+    train = rw.load("train")
+    pos, rss, _ = rw.cell_samples(train)
+    radio_map = RadioMap.from_samples(pos, rw.bssids(train[0].rss_dbm.shape[1]), rss)
+    start = rw.load("test")[9].xy_m[0]
+    holed = rw.holed_map((pos, rss), radio_map, start)
+    full, left = np.asarray(radio_map.positions), np.asarray(holed.positions)
+    near = np.hypot(*(full - start).T) < rw.HOLE_M
+    assert near.sum() >= 5 and len(left) == len(full) - int(near.sum())
+    assert np.min(np.hypot(*(left - start).T)) >= rw.HOLE_M
+    assert holed.bounds == radio_map.bounds  # the robot can still be placed in the hole
