@@ -31,6 +31,9 @@ class Estimator:
         n: particles.
         mode: ``"cluster"`` or ``"mean"``.
         cluster_cell_m: the cluster histogram's cell (m); the cluster radius is 1.5 cells.
+        start_from_mean: the mean shift also starts from the whole set's weighted mean (two
+            steps) and the heavier of the two clusters is the estimate; False: only from
+            the last estimate, which was made before the last motion.
         map_var_m2: added to the x and y variances of every covariance (m^2): the map and
             model error the particle spread does not show (``FilterOptions.cov_map_factor``).
         converged_radius_m: the radius ``converged`` promises (m): the reported 95 %
@@ -53,6 +56,7 @@ class Estimator:
         spread_factor: float,
         map_var_m2: float,
         still_scans_cap: int = 1,
+        start_from_mean: bool = False,
         converged_radius_m: float,
         converged_weight: float,
         converged_support: float,
@@ -64,6 +68,7 @@ class Estimator:
         self.mode = mode
         self.spread_factor = spread_factor
         self.still_scans_cap = still_scans_cap
+        self.start_from_mean = start_from_mean
         self.map_var_m2 = map_var_m2
         self.converged_radius_m = converged_radius_m
         # the 95 % ellipse's semi-major axis is sqrt(CHI2_95 * largest variance)
@@ -120,9 +125,10 @@ class Estimator:
         ``"cluster"``: when the whole set is compact (1-sigma spread s at most a tenth of
         the cluster radius R) it is the whole set's mean: by Chebyshev at most s^2/R^2 (1%)
         of the weight lies beyond R, which moves the mean by less than s^2/R. Otherwise one
-        mean-shift step from the last estimate (two after a reset), and when that cluster
-        holds less than half the weight, a search from the densest 3 x 3 block of a weight
-        histogram.
+        mean-shift step from the last estimate (two after a reset); with
+        ``start_from_mean`` also two from the whole set's mean, the heavier cluster
+        winning; and when that cluster holds less than half the weight, a search from the
+        densest 3 x 3 block of a weight histogram.
         """
         np.cos(b[2], out=b[3])
         np.sin(b[2], out=b[4])
@@ -147,6 +153,15 @@ class Estimator:
             self._center[0, 0], self._center[1, 0] = mx, my
         steps = 1 if self._have_center else 2
         cx, cy, cth, weight = self._mean_shift(b, w, steps, total)
+        if self.start_from_mean and self._have_center:
+            # the last estimate is a motion behind the particles: a window there holds the
+            # cloud's trailing part only; from the set's mean the same mode is found whole
+            self._center[0, 0], self._center[1, 0] = mx, my
+            alt = self._mean_shift(b, w, 2, total)
+            if alt[3] > weight:
+                cx, cy, cth, weight = alt
+            else:
+                self._center[0, 0], self._center[1, 0] = cx, cy
         if weight < 0.5:  # another mode may be heavier: look for it
             self._densest_block(b, w)
             alt = self._mean_shift(b, w, 2, total)

@@ -93,6 +93,11 @@ class FilterOptions:
         estimate: ``"cluster"`` (weighted mean of the strongest cluster) or ``"mean"``.
         cluster_cell_m: the cluster histogram's cell; the cluster is the particles within
             1.5 cells of its mode.
+        estimate_from_mean: the mode is looked for by mean shift from the last estimate
+            *and* from the whole set's weighted mean, the heavier cluster winning (True);
+            from the last estimate only (False, the filter before issue 16). The last
+            estimate was made before the last motion, so a window there holds only the
+            trailing part of a moving robot's cloud (``docs/filter.md``).
         cov_spread_factor, cov_still_scans, cov_map_factor: the pose covariance is the
             particles' with its x-y block multiplied by ``cov_spread_factor`` x sqrt(min(n,
             ``cov_still_scans``)) (the x-theta and y-theta terms by its square root), n the
@@ -151,6 +156,7 @@ class FilterOptions:
     ess_floor: float = 0.0
     estimate: Literal["cluster", "mean"] = "cluster"
     cluster_cell_m: float = 1.0
+    estimate_from_mean: bool = True
     cov_spread_factor: float = 3.0
     cov_still_scans: int = 4
     cov_map_factor: float = 0.10
@@ -355,6 +361,7 @@ class ParticleFilter:
             n,
             mode=fo.estimate,
             cluster_cell_m=fo.cluster_cell_m,
+            start_from_mean=fo.estimate_from_mean,
             spread_factor=fo.cov_spread_factor,
             still_scans_cap=fo.cov_still_scans,
             map_var_m2=fo.cov_map_factor * spacing_m**2,

@@ -194,3 +194,62 @@ def test_the_densest_block_search_finds_the_heavier_of_two_modes() -> None:
     pose = est.estimate(b, w, float(n), 0.0)
     assert (pose.x, pose.y) == pytest.approx((8.25, 2.25), abs=1e-5)
     assert pose.cluster_weight == pytest.approx(0.7, abs=1e-6)
+
+
+
+def tracking_estimator(n: int, start_from_mean: bool) -> Estimator:
+    return Estimator(
+        BOUNDS, n, mode="cluster", cluster_cell_m=1.0, spread_factor=1.0, map_var_m2=0.0,
+        start_from_mean=start_from_mean, converged_radius_m=3.0, converged_weight=0.9,
+        converged_support=0.9, converged_heading_after_m=0.5, converged_heading_r=0.9,
+    )  # fmt: skip
+
+
+def corridor_cloud(n: int, x_m: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A walking robot's belief along a corridor (sd 0.8 m along x, 0.1 m across)."""
+    rng = np.random.default_rng(seed)
+    b = np.zeros((6, n), np.float32)
+    b[0] = x_m + 0.8 * rng.standard_normal(n)
+    b[1] = 10.0 + 0.1 * rng.standard_normal(n)
+    b[5] = 1.0
+    return b, np.full(n, 1.0 / n, np.float32)
+
+
+@pytest.mark.parametrize("step_m", [0.6, 0.8, 1.0, 1.2])  # WiFine: 1.2 / 1.7 m per scan
+def test_the_estimate_keeps_up_with_a_moving_belief(step_m: float) -> None:
+    # The last estimate was made before the robot moved: the mean shift's window there
+    # holds the cloud's trailing part, so the estimate lags behind the belief (issue 16:
+    # WiFine's error is mostly along the walk; at larger steps the window holds under half
+    # the weight every other scan and the densest-block search resets it, so the lag
+    # alternates). From the set's mean the mode is found whole.
+    n = 4000
+    lag = {}
+    for from_mean in (False, True):
+        est = tracking_estimator(n, from_mean)
+        behind = []
+        for k in range(8):
+            b, w = corridor_cloud(n, 4.0 + step_m * k, seed=k)
+            pose = est.estimate(b, w, float(n), step_m * k)
+            behind.append(float(b[0] @ w) - pose.x)
+        lag[from_mean] = float(np.mean(behind[2:]))
+    assert lag[False] > 0.2  # the window from the last estimate lags (0.23-0.49 m)
+    assert abs(lag[True]) < 0.05
+    assert lag[True] < 0.2 * lag[False]
+
+
+def test_from_the_mean_a_far_mode_does_not_take_over_the_estimate() -> None:
+    # Two modes 8 m apart (weights 0.6 / 0.4): the set's mean lies between them, where the
+    # window holds little weight, so the mode tracked from the last estimate stays.
+    n = 4000
+    rng = np.random.default_rng(3)
+    b = np.zeros((6, n), np.float32)
+    heavy = rng.random(n) < 0.6
+    b[0] = np.where(heavy, 6.0, 14.0) + 0.5 * rng.standard_normal(n)
+    b[1] = 10.0 + 0.5 * rng.standard_normal(n)
+    b[5] = 1.0
+    w = np.full(n, 1.0 / n, np.float32)
+    est = tracking_estimator(n, True)
+    for _ in range(3):
+        pose = est.estimate(b, w, float(n), 0.0)
+        assert pose.x == pytest.approx(float(b[0][heavy].mean()), abs=0.05)
+        assert pose.cluster_weight == pytest.approx(0.6, abs=0.05)
