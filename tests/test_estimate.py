@@ -196,7 +196,6 @@ def test_the_densest_block_search_finds_the_heavier_of_two_modes() -> None:
     assert pose.cluster_weight == pytest.approx(0.7, abs=1e-6)
 
 
-
 def tracking_estimator(n: int, start_from_mean: bool) -> Estimator:
     return Estimator(
         BOUNDS, n, mode="cluster", cluster_cell_m=1.0, spread_factor=1.0, map_var_m2=0.0,
