@@ -381,6 +381,15 @@ MUTATIONS = (
         "a thin scan tempered by its own AP count, not as a full scan of the expected size",
         ("tests/test_failure_modes.py",),
     ),
+    # --- acc ---
+    Mutation(
+        "estimate-from-last-only",
+        "haskond/estimate.py",
+        r"if self\.start_from_mean and self\._have_center:",
+        "if False:",
+        "the mean shift starts from the last estimate only: the estimate lags a moving belief",
+        ("tests/test_estimate.py",),
+    ),
 )
 
 
