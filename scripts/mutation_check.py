@@ -440,6 +440,15 @@ MUTATIONS = (
         "sensor resetting never injects (a start the survey did not cover is locked onto)",
         ("tests/test_failure_modes.py",),
     ),
+    # --- acc ---
+    Mutation(
+        "estimate-from-last-only",
+        "haskond/estimate.py",
+        r"if self\.start_from_mean and self\._have_center:",
+        "if False:",
+        "the mean shift starts from the last estimate only: the estimate lags a moving belief",
+        ("tests/test_estimate.py",),
+    ),
 )
 
 
