@@ -19,7 +19,6 @@ guessed as UTF-16 or UTF-32 as ``json.loads`` does for bytes.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Any, Literal
 
 DETAIL_CHARS = 100  # the decoder's message is cut there: it may quote the input
@@ -62,8 +61,3 @@ def decode(data: str | bytes | bytearray | memoryview, *, allow_nan: bool = True
         raise JsonTextError("json", "nested too deeply") from None
     except ValueError as err:  # JSONDecodeError, a 4,300-digit integer, a refused constant
         raise JsonTextError("json", str(err)[:DETAIL_CHARS]) from None
-
-
-def read(path: str | Path, *, allow_nan: bool = True) -> Any:
-    """:func:`decode` of a file's bytes; ``OSError`` when it cannot be read."""
-    return decode(Path(path).read_bytes(), allow_nan=allow_nan)

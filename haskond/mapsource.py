@@ -172,7 +172,7 @@ class MapCache:
     def load(self, cfg: Config) -> CachedMap | None:
         """The cached map of ``cfg``'s source, or None (none, another source's, unreadable)."""
         try:
-            doc = jsontext.read(self.path)
+            doc = jsontext.decode(Path(self.path).read_bytes())
         except FileNotFoundError:
             return None
         except (OSError, jsontext.JsonTextError) as err:

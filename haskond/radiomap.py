@@ -549,7 +549,7 @@ class RadioMap:
     def load(cls, path: str | Path) -> RadioMap:
         """Read a JSON radio map. Raises :class:`RadioMapError` for a malformed file."""
         try:
-            doc = jsontext.read(path)
+            doc = jsontext.decode(Path(path).read_bytes())
         except OSError as err:
             raise RadioMapError(f"{path}: cannot read: {err}") from err
         except jsontext.JsonTextError as err:

@@ -97,15 +97,16 @@ def test_nan_and_infinity_are_values_unless_refused() -> None:
             jsontext.decode(text, allow_nan=False)
 
 
-def test_read_decodes_a_file_and_lets_oserror_through(tmp_path: pytest.TempPathFactory) -> None:
-    path = tmp_path / "doc.json"  # type: ignore[operator]
-    path.write_bytes(b'{"x": [1, 2]}')
-    assert jsontext.read(path) == {"x": [1, 2]}
+def test_a_deep_map_file_is_a_radio_map_error(tmp_path: pytest.TempPathFactory) -> None:
+    from haskond.errors import RadioMapError
+    from haskond.radiomap import RadioMap
+
+    path = tmp_path / "map.json"  # type: ignore[operator]
     path.write_bytes(DEEP)
-    with pytest.raises(JsonTextError, match="nested too deeply"):
-        jsontext.read(path)
-    with pytest.raises(FileNotFoundError):
-        jsontext.read(tmp_path / "absent.json")  # type: ignore[operator]
+    with pytest.raises(RadioMapError, match="nested too deeply"):
+        RadioMap.load(path)
+    with pytest.raises(RadioMapError, match="cannot read"):
+        RadioMap.load(tmp_path / "absent.json")  # type: ignore[operator]
 
 
 def test_a_deep_ack_is_an_invalid_ack_not_a_recursion_error() -> None:

@@ -85,8 +85,9 @@ ALLOWED: dict[tuple[str, str, str], str] = {
     ("haskond/radiomap.py", "RadioMap.save", ".write_text"): (
         "documented thin file wrapper: writes the JSON text of to_dict(); the format is pure"
     ),
-    ("haskond/radiomap.py", "RadioMap.load", ".read_text"): (
-        "documented thin file wrapper: reads text for from_dict(); errors -> RadioMapError"
+    ("haskond/radiomap.py", "RadioMap.load", ".read_bytes"): (
+        "documented thin file wrapper: reads bytes for jsontext.decode() and from_dict(); "
+        "errors -> RadioMapError"
     ),
     ("haskond/radiomap.py", "RadioMap.from_csv", ".read_text"): (
         "documented thin file wrapper: reads text for from_csv_text(), which is pure"
@@ -562,7 +563,7 @@ def test_clean_pure_module_has_no_violation(tmp_path: Path) -> None:
 
 
 def test_allowed_exception_is_exact(tmp_path: Path) -> None:
-    """radiomap may read text in RadioMap.load, and nowhere else."""
+    """radiomap may read bytes in RadioMap.load, and nowhere else."""
     src = textwrap.dedent('''\
         """Maps.
 
@@ -573,14 +574,14 @@ def test_allowed_exception_is_exact(tmp_path: Path) -> None:
 
         class RadioMap:
             def load(self, path):
-                return Path(path).read_text()
+                return Path(path).read_bytes()
 
             def peek(self, path):
-                return Path(path).read_text()
+                return Path(path).read_bytes()
         ''')
     report = _plant(tmp_path, {"haskond/radiomap.py": src})
     assert [(v.scope, v.name) for v in unallowed(report.violations)] == [
-        ("RadioMap.peek", ".read_text")
+        ("RadioMap.peek", ".read_bytes")
     ]
 
 

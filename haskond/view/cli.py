@@ -150,7 +150,7 @@ def add_replay_flags(r: argparse.ArgumentParser) -> None:
 
 def _read_json(path: str, what: str) -> Any:
     try:
-        return jsontext.read(path)
+        return jsontext.decode(Path(path).read_bytes())
     except (OSError, jsontext.JsonTextError) as err:
         raise ViewSetupError(f"{what} {path}: cannot read: {err}") from None
 
