@@ -208,9 +208,11 @@ class Localizer:
         self.geometry = geometry
         self.parser = FrameParser()
         self.odometry = DiffDrive(geometry)
-        self.filter = ParticleFilter(radio_map, n_particles, seed, **dict(filter_options or {}))
+        # each scan is applied at its own measurement time (_measurement_time, _advance_to)
+        # and the pose carried to now by ahead(): the filter's own lead would count it twice
+        self._filter_options = {**dict(filter_options or {}), "scan_lag_fraction": 0.0}
+        self.filter = ParticleFilter(radio_map, n_particles, seed, **self._filter_options)
         self._seed = seed
-        self._filter_options = dict(filter_options or {})
         self._map_swaps = 0
         self.max_scan_age_ms = max_scan_age_ms
         self.publish = publish

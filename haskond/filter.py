@@ -46,6 +46,7 @@ from haskond.radiomap import RadioMap
 from haskond.recovery import Recovery
 from haskond.resample import Resampler
 from haskond.rssoffset import RssOffsetEstimator
+from haskond.scanlag import ScanLag
 
 F32 = np.float32
 TWO_PI = 2.0 * math.pi
@@ -143,6 +144,16 @@ class FilterOptions:
             scoring (``rss_offset_db``); ``"off"`` (default for now, and the paper) scores
             the readings as they come (``docs/filter.md``: it costs UJI month 02's own
             walk accuracy).
+        scan_lag_fraction: scans fed without a time may lag (a scanner sweeping its
+            channels, a phone returning cached results), and the belief, fed each scan
+            after the whole increment, then trails the robot along its path: the estimate
+            is reported this fraction of the cloud's mean displacement since the previous
+            scan ahead of the particles' (:class:`haskond.scanlag.ScanLag`; the particles
+            are not moved). 0.5 (default): scans back to back, readings spread evenly over
+            the interval; 0: off (the paper). No lead for a scan after an interval without
+            motion. :class:`haskond.core.Localizer` times each scan itself (``last seen``
+            ages, the scan's run) and sets it to 0
+            (``docs/filter.md``, *Scans that lag*).
     """
 
     resampling: Literal["systematic", "multinomial"] = "systematic"
@@ -182,6 +193,7 @@ class FilterOptions:
     floor_switch_p: float = 0.03
     floor_transition_p: float = 0.25
     rss_offset: Literal["estimate", "off"] = "off"
+    scan_lag_fraction: float = 0.5
 
     @classmethod
     def paper(cls) -> FilterOptions:
@@ -197,6 +209,7 @@ class FilterOptions:
             cov_still_scans=1,
             cov_map_factor=0.0,
             cov_jump_factor=0.0,
+            scan_lag_fraction=0.0,
         )
 
 
@@ -311,6 +324,7 @@ class ParticleFilter:
         self._w = np.empty(n, F32)
         self._ll = np.empty(n + self.model.n_probes, F32)
         self._tmp = np.empty(n, F32)
+        self._since = [0.0, 0.0, 0.0]  # odometry since the last update, its start's frame
         self._resampler = Resampler(n, n, fo.resampling)
         self._units_stale = True
         self.motion = MotionModel(
@@ -373,6 +387,7 @@ class ParticleFilter:
             if isinstance(self.model, FloorMeasurementModel)
             else None,
         )
+        self.scan_lag = ScanLag(n, fo.scan_lag_fraction)
         self.converged_radius_m = (
             fo.converged_radius_spacings * spacing_m
             if fo.converged_radius_m is None
@@ -543,6 +558,8 @@ class ParticleFilter:
         self._jump_var_m2 = 0.0
         self._jump_due = False
         self._belief_ok = False
+        self._since[0] = self._since[1] = self._since[2] = 0.0
+        self.scan_lag.clear()
 
     def _clamp(self) -> None:
         b = self._buf
@@ -565,6 +582,12 @@ class ParticleFilter:
         self._still_m += step_m
         if self.options.cov_jump_factor > 0.0:
             o = self._odo
+            c, s = math.cos(o[2]), math.sin(o[2])
+            o[0] += c * dx_m - s * dy_m
+            o[1] += s * dx_m + c * dy_m
+            o[2] += dtheta_rad
+        if self.options.scan_lag_fraction > 0.0:
+            o = self._since
             c, s = math.cos(o[2]), math.sin(o[2])
             o[0] += c * dx_m - s * dy_m
             o[1] += s * dx_m + c * dy_m
@@ -626,6 +649,9 @@ class ParticleFilter:
                 o = offset.offset_db
                 values = [v - o for v in raw]
         model.set_scan_all(aps, values)
+        since = self._since
+        self.scan_lag.begin(self._buf, self._w, (since[0], since[1], since[2]))
+        since[0] = since[1] = since[2] = 0.0
         if self._units_stale:
             model.units_of(self._buf[:2])
             self._units_stale = False
@@ -778,13 +804,23 @@ class ParticleFilter:
                 )
             )
             self._belief_ok = pose.converged  # lets a converged belief teach the RSS offset
+            pose = self._led(pose)
             return pose if self._only_floor is None else replace(pose, floor=self._only_floor)
         best, w_best = floors.majority(self._w)
         pose = self._widened(
             self.estimator.estimate(self._buf, w_best, self.ess, self._travel_m, self._still_scans)
         )
         self._belief_ok = pose.converged
-        return replace(pose, floor=int(floors.ids[best]))
+        return replace(self._led(pose), floor=int(floors.ids[best]))
+
+    def _led(self, pose: Pose) -> Pose:
+        """``pose`` moved by the scan's lead (:class:`haskond.scanlag.ScanLag`), inside the
+        bounds."""
+        lx, ly = self.scan_lag.lead
+        if lx == 0.0 and ly == 0.0:
+            return pose
+        (x0, y0), (x1, y1) = self._lo_hi
+        return replace(pose, x=min(max(pose.x + lx, x0), x1), y=min(max(pose.y + ly, y0), y1))
 
     def _widened(self, pose: Pose) -> Pose:
         """``pose`` with the jump memory (``cov_jump_factor``) on its x and y variances."""

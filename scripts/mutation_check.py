@@ -449,6 +449,39 @@ MUTATIONS = (
         "the mean shift starts from the last estimate only: the estimate lags a moving belief",
         ("tests/test_estimate.py",),
     ),
+    # --- scan lag ---
+    Mutation(
+        "scan-lead-final-heading",
+        "haskond/scanlag.py",
+        r"np\.subtract\(state\[2\], F32\(dth\), out=c\)",
+        "np.copyto(c, state[2])",
+        "the lead along each particle's final heading, not the increment's start frame",
+        ("tests/test_scan_lag.py",),
+    ),
+    Mutation(
+        "scan-lead-kept-over-reset",
+        "haskond/filter.py",
+        r"        self\.scan_lag\.clear\(\)\n",
+        "        pass\n",
+        "a reset keeps the last scan's lead",
+        ("tests/test_scan_lag.py",),
+    ),
+    Mutation(
+        "scan-lead-after-a-stop",
+        "haskond/scanlag.py",
+        r"not \(moved and moved_before\)",
+        "not moved",
+        "a scan after a stop (a stop-and-go survey) gets a lead",
+        ("tests/test_scan_lag.py",),
+    ),
+    Mutation(
+        "scan-lead-in-localizer",
+        "haskond/core.py",
+        r'"scan_lag_fraction": 0\.0\}',
+        "}",
+        "the Localizer's filter leads scans it has already placed in time",
+        ("tests/test_scan_lag.py",),
+    ),
 )
 
 

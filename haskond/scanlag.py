@@ -1,0 +1,76 @@
+"""The estimate's lead for scans that lag the odometry.
+
+[P] pure (numpy). A scan's readings are gathered over the time it takes (a scanner sweeping
+its channels, a phone handing out cached results), so a scan fed to the filter after the
+whole odometry increment since the previous one says where the robot was some fraction of
+that motion ago, and the belief trails the robot along its path. The filter does not move
+its particles for it (a lead fed back into the belief would teach the belief its own
+error): it reports its estimate ``fraction`` x the cloud's mean displacement since the
+previous scan ahead of the particles' (:class:`ScanLag`).
+
+The fraction cannot be learnt from the scans: at constant speed along a path, scans that
+lag by a fixed fraction are the same evidence as scans that do not, on a map shifted along
+the path (docs/filter.md, *Scans that lag*). So it is fixed: 0.5 when scans follow each
+other with their readings spread evenly over the interval. A scan after an interval
+without motion (the robot stood at the previous scan: a stop-and-go survey, a robot that
+waits) gets no lead: its readings are taken as of its arrival. No allocation per step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+F32 = np.float32
+
+
+class ScanLag:
+    """The lead (m, world frame) to add to the estimate after each scan."""
+
+    def __init__(self, n_particles: int, fraction: float) -> None:
+        if not 0.0 <= fraction <= 1.0:
+            raise ValueError(f"scan_lag_fraction must be in [0, 1], got {fraction}")
+        self.fraction = float(fraction)
+        self._c = np.empty(n_particles, F32)
+        self._s = np.empty(n_particles, F32)
+        self.lead = [0.0, 0.0]
+        self._moved_before = False  # the interval before the previous scan had motion
+        self.led = 0  # scans given a lead
+
+    def clear(self) -> None:
+        """No lead and no motion before (a reset belief)."""
+        self.lead[0] = self.lead[1] = 0.0
+        self._moved_before = False
+
+    def begin(
+        self,
+        state: NDArray[np.float32],
+        w: NDArray[np.float32],
+        since: tuple[float, float, float],
+    ) -> None:
+        """Before a scan is scored: the prior (``state`` rows x, y, theta; weights ``w``)
+        and the odometry ``since`` the previous scan (dx, dy m, dtheta rad, in the frame of
+        its start). Sets :attr:`lead`."""
+        dx, dy, dth = since
+        moved = dx != 0.0 or dy != 0.0
+        moved_before, self._moved_before = self._moved_before, moved
+        self.lead[0] = self.lead[1] = 0.0
+        if self.fraction == 0.0 or not (moved and moved_before):
+            return
+        total = float(np.add.reduce(w))
+        if not total > 0.0:
+            return
+        c, s = self._c, self._s
+        np.subtract(state[2], F32(dth), out=c)  # each particle's heading at the start
+        np.sin(c, out=s)
+        np.cos(c, out=c)
+        mc, ms = float(np.dot(w, c)) / total, float(np.dot(w, s)) / total
+        f = self.fraction
+        self.lead[0] = f * (mc * dx - ms * dy)
+        self.lead[1] = f * (ms * dx + mc * dy)
+        if math.isfinite(self.lead[0]) and math.isfinite(self.lead[1]):
+            self.led += 1
+        else:
+            self.lead[0] = self.lead[1] = 0.0
