@@ -417,6 +417,7 @@ _OPTION_FRACTION = frozenset(  # 0 ... 1
         "converged_support",
         "converged_heading_r",
         "thin_scan_fraction",
+        "scan_lag_fraction",
     ]
 )
 _OPTION_BELOW_ONE = frozenset(["cov_jump_memory"])  # 0 ... 1, 1 excluded (a memory that decays)
