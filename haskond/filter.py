@@ -805,13 +805,21 @@ class ParticleFilter:
             )
             self._belief_ok = pose.converged  # lets a converged belief teach the RSS offset
             pose = self._led(pose)
+            self._note_headings()
             return pose if self._only_floor is None else replace(pose, floor=self._only_floor)
         best, w_best = floors.majority(self._w)
         pose = self._widened(
             self.estimator.estimate(self._buf, w_best, self.ess, self._travel_m, self._still_scans)
         )
         self._belief_ok = pose.converged
+        self._note_headings()
         return replace(self._led(pose), floor=int(floors.ids[best]))
+
+    def _note_headings(self) -> None:
+        """The estimate's heading moments for the next scan's lead (no particle pass)."""
+        if self.options.scan_lag_fraction > 0.0:
+            mc, ms = self.estimator.mean_heading_vector
+            self.scan_lag.note(mc, ms, self._since[2])
 
     def _led(self, pose: Pose) -> Pose:
         """``pose`` moved by the scan's lead (:class:`haskond.scanlag.ScanLag`), inside the

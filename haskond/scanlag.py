@@ -24,25 +24,39 @@ import numpy as np
 from numpy.typing import NDArray
 
 F32 = np.float32
+SAMPLE = 256  # particles the cloud's mean displacement is taken from (at most about)
 
 
 class ScanLag:
     """The lead (m, world frame) to add to the estimate after each scan."""
 
-    def __init__(self, n_particles: int, fraction: float) -> None:
+    def __init__(self, n_particles: int, fraction: float, sample: int = SAMPLE) -> None:
         if not 0.0 <= fraction <= 1.0:
             raise ValueError(f"scan_lag_fraction must be in [0, 1], got {fraction}")
         self.fraction = float(fraction)
-        self._c = np.empty(n_particles, F32)
-        self._s = np.empty(n_particles, F32)
+        # the mean displacement from every stride-th particle: a constant cost per scan
+        self._stride = max(1, n_particles // max(1, sample))
+        m = len(range(0, n_particles, self._stride))
+        self._c = np.empty(m, F32)
+        self._s = np.empty(m, F32)
+        self._w = np.empty(m, F32)
         self.lead = [0.0, 0.0]
         self._moved_before = False  # the interval before the previous scan had motion
+        self._noted: tuple[float, float] | None = None  # mean cos, sin at the increment's start
         self.led = 0  # scans given a lead
 
     def clear(self) -> None:
         """No lead and no motion before (a reset belief)."""
         self.lead[0] = self.lead[1] = 0.0
         self._moved_before = False
+        self._noted = None
+
+    def note(self, mean_cos: float, mean_sin: float, turned_rad: float) -> None:
+        """An estimate's weighted mean of cos and sin of the headings, taken ``turned_rad``
+        of odometry after the previous scan: the next :meth:`begin` uses it (turned back)
+        instead of the particles, which is exact while nothing but motion happens between."""
+        c, s = math.cos(turned_rad), math.sin(turned_rad)
+        self._noted = (mean_cos * c + mean_sin * s, mean_sin * c - mean_cos * s)
 
     def begin(
         self,
@@ -52,21 +66,30 @@ class ScanLag:
     ) -> None:
         """Before a scan is scored: the prior (``state`` rows x, y, theta; weights ``w``)
         and the odometry ``since`` the previous scan (dx, dy m, dtheta rad, in the frame of
-        its start). Sets :attr:`lead`."""
+        its start). Sets :attr:`lead`: from the last :meth:`note` when there was one since
+        the previous scan, else the weighted mean over every stride-th particle (about
+        ``sample`` of them)."""
         dx, dy, dth = since
         moved = dx != 0.0 or dy != 0.0
         moved_before, self._moved_before = self._moved_before, moved
+        noted, self._noted = self._noted, None
         self.lead[0] = self.lead[1] = 0.0
         if self.fraction == 0.0 or not (moved and moved_before):
             return
-        total = float(np.add.reduce(w))
-        if not total > 0.0:
-            return
-        c, s = self._c, self._s
-        np.subtract(state[2], F32(dth), out=c)  # each particle's heading at the start
-        np.sin(c, out=s)
-        np.cos(c, out=c)
-        mc, ms = float(np.dot(w, c)) / total, float(np.dot(w, s)) / total
+        if noted is not None:
+            mc, ms = noted
+        else:
+            k = self._stride
+            ws = self._w
+            np.copyto(ws, w[::k])
+            total = float(np.add.reduce(ws))
+            if not total > 0.0:
+                return
+            c, s = self._c, self._s
+            np.subtract(state[2, ::k], F32(dth), out=c)  # each one's heading at the start
+            np.sin(c, out=s)
+            np.cos(c, out=c)
+            mc, ms = float(np.dot(ws, c)) / total, float(np.dot(ws, s)) / total
         f = self.fraction
         self.lead[0] = f * (mc * dx - ms * dy)
         self.lead[1] = f * (ms * dx + mc * dy)

@@ -453,8 +453,8 @@ MUTATIONS = (
     Mutation(
         "scan-lead-final-heading",
         "haskond/scanlag.py",
-        r"np\.subtract\(state\[2\], F32\(dth\), out=c\)",
-        "np.copyto(c, state[2])",
+        r"np\.subtract\(state\[2, ::k\], F32\(dth\), out=c\)",
+        "np.copyto(c, state[2, ::k])",
         "the lead along each particle's final heading, not the increment's start frame",
         ("tests/test_scan_lag.py",),
     ),
@@ -472,6 +472,14 @@ MUTATIONS = (
         r"not \(moved and moved_before\)",
         "not moved",
         "a scan after a stop (a stop-and-go survey) gets a lead",
+        ("tests/test_scan_lag.py",),
+    ),
+    Mutation(
+        "scan-lead-note-not-turned-back",
+        "haskond/scanlag.py",
+        r"c, s = math\.cos\(turned_rad\), math\.sin\(turned_rad\)",
+        "c, s = 1.0, 0.0",
+        "an estimate's headings after a turn taken as the increment's start",
         ("tests/test_scan_lag.py",),
     ),
     Mutation(

@@ -46,7 +46,7 @@ def step(pf: ParticleFilter, move: tuple[float, float, float], scan_seed: int) -
 
 def lead_of(plain: ParticleFilter, led: ParticleFilter) -> tuple[float, float]:
     a, b = plain.estimate(), led.estimate()
-    assert b.theta == pytest.approx(a.theta, abs=1e-9)
+    assert b.theta == pytest.approx(a.theta, abs=1e-6)  # float32 sums in another order
     return b.x - a.x, b.y - a.y
 
 
@@ -64,6 +64,31 @@ def test_the_lead_is_the_fraction_of_the_increment_in_its_start_frame() -> None:
         pf.predict(0.2, 0.0, 0.0)
     assert lead_of(plain, led) == pytest.approx((0.5, 0.0), abs=1e-4)
     assert led.scan_lag.led == 1 and plain.scan_lag.led == 0
+
+
+def test_the_lead_from_an_estimate_between_scans_is_the_same() -> None:
+    """The filter takes the headings from the last estimate when there was one since the
+    previous scan (turned back by the odometry after it), else from the particles."""
+    plain, led, noted = (*two_filters(0.5), two_filters(0.5)[1])
+    for pf in (plain, led, noted):
+        step(pf, (0.5, 0.0, 0.0), 1)
+    noted.estimate()
+    noted.predict(0.4, 0.0, math.pi / 2)
+    noted.estimate()  # after a quarter turn: its headings are turned back for the lead
+    noted.predict(0.6, 0.0, 0.0)  # in the turned frame: +y
+    for pf in (plain, led):
+        pf.predict(0.4, 0.0, math.pi / 2)
+        pf.predict(0.6, 0.0, 0.0)
+    world = paper_world(0)
+    for pf in (plain, led, noted):
+        pf.update(observe(world, world.landmark_index((5.0, 5.0)), np.random.default_rng(2)))
+    # 0.4 m along x, then 0.6 m along y: half of it
+    assert lead_of(plain, led) == pytest.approx((0.2, 0.3), abs=1e-4)
+    # the extra estimates move the estimator's own search start (so its estimate), not the
+    # particles or the lead
+    assert np.array_equal(plain.particles, noted.particles)
+    assert noted.scan_lag.lead == pytest.approx(led.scan_lag.lead, abs=1e-6)
+    assert led.scan_lag.lead == pytest.approx([0.2, 0.3], abs=1e-4)
 
 
 def test_no_lead_without_motion_since_or_before_the_last_scan() -> None:
