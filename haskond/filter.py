@@ -41,6 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 from haskond.estimate import Estimator
 from haskond.measurement import FloorMeasurementModel, MeasurementModel, MeasurementOptions
 from haskond.motion import MotionModel, wrap_inplace
+from haskond.odometry import compose
 from haskond.pose import Pose
 from haskond.radiomap import RadioMap
 from haskond.recovery import Recovery
@@ -582,16 +583,10 @@ class ParticleFilter:
         self._still_m += step_m
         if self.options.cov_jump_factor > 0.0:
             o = self._odo
-            c, s = math.cos(o[2]), math.sin(o[2])
-            o[0] += c * dx_m - s * dy_m
-            o[1] += s * dx_m + c * dy_m
-            o[2] += dtheta_rad
+            o[:] = compose((o[0], o[1], o[2]), (dx_m, dy_m, dtheta_rad))
         if self.options.scan_lag_fraction > 0.0:
             o = self._since
-            c, s = math.cos(o[2]), math.sin(o[2])
-            o[0] += c * dx_m - s * dy_m
-            o[1] += s * dx_m + c * dy_m
-            o[2] += dtheta_rad
+            o[:] = compose((o[0], o[1], o[2]), (dx_m, dy_m, dtheta_rad))
         self.motion.apply(self._buf, dx_m, dy_m, dtheta_rad, self._rng)
         self._clamp()
         self._units_stale = True
