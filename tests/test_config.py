@@ -326,6 +326,17 @@ def _config(tmp_path: Path, extra: str = "", map_file: Path | str = MAP) -> str:
         ("[filter.options]\ncov_jump_memory = 1.0\n", "cov_jump_memory: 1.0 must be >= 0 and < 1"),
         ("[filter.options]\nrecovery_learn_z = -3.0\n", "recovery_learn_z: -3.0 must be > 0"),
         ("[filter.options]\nconverged_weight = 1.5\n", "converged_weight: 1.5 must be in 0"),
+        ("[filter.options]\ncov_jump_allow = -1.0\n", "cov_jump_allow: -1.0 must be >= 0"),
+        ("[filter.options]\nrecovery_drop_z = 0.0\n", "recovery_drop_z: 0.0 must be > 0"),
+        ("[filter.options]\nrecovery_clip_z = -1.0\n", "recovery_clip_z: -1.0 must be > 0"),
+        ("[filter.options]\nscan_lag_fraction = 1.5\n", "scan_lag_fraction: 1.5 must be in 0"),
+        ("[filter.options]\nscan_lag_fraction = nan\n", "scan_lag_fraction: nan is not a number"),
+        ("[filter.options]\nscan_lag_fraction = inf\n", "scan_lag_fraction: inf is not a number"),
+        ('[filter.options]\nscan_lag_fraction = "half"\n', "scan_lag_fraction: 'half' is not a"),
+        (
+            "[filter.options]\nscan_lag_fraction = " + "9" * 400 + "\n",
+            "scan_lag_fraction: 9999999999999999999999999999999999999... is too large for a number",
+        ),
         (
             "[filter.options]\nsigma_min_dbm = 8.0\nsigma_max_dbm = 3.0\n",
             "sigma_min_dbm 8.0 must be <= sigma_max_dbm 3.0",
