@@ -172,7 +172,7 @@ class MapCache:
     def load(self, cfg: Config) -> CachedMap | None:
         """The cached map of ``cfg``'s source, or None (none, another source's, unreadable)."""
         try:
-            doc = jsontext.decode(Path(self.path).read_bytes())
+            doc = jsontext.decode(self.path.read_bytes())
         except FileNotFoundError:
             return None
         except (OSError, jsontext.JsonTextError) as err:

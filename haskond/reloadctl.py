@@ -133,7 +133,7 @@ def request_and_wait(state_dir: Path, pid: int, timeout_s: float) -> dict[str, A
 def _read_result(path: Path) -> dict[str, Any] | None:
     """``reload.json`` as a dict, or None while absent or not (yet) a JSON object."""
     try:
-        value = jsontext.decode(Path(path).read_bytes())
+        value = jsontext.decode(path.read_bytes())
     except (OSError, jsontext.JsonTextError):
         return None
     return value if isinstance(value, dict) else None

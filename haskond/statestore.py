@@ -78,7 +78,7 @@ def read_saved(path: Path) -> SavedPose | None:
 def read_applied_initialpose(state_dir: Path) -> str | None:
     """The SHA-256 (hex) of the last initial pose applied, or None (absent or unreadable)."""
     try:
-        doc = jsontext.decode(Path(state_dir / INITIALPOSE_FILE).read_bytes())
+        doc = jsontext.decode((state_dir / INITIALPOSE_FILE).read_bytes())
     except FileNotFoundError:
         return None
     except (OSError, jsontext.JsonTextError) as err:
@@ -111,7 +111,7 @@ _HEX = frozenset("0123456789abcdefABCDEF")
 def read_reload_nonce(state_dir: Path) -> str | None:
     """The nonce of ``reload-request``, or None (absent, unreadable or not hex)."""
     try:
-        doc = jsontext.decode(Path(state_dir / RELOAD_REQUEST_FILE).read_bytes())
+        doc = jsontext.decode((state_dir / RELOAD_REQUEST_FILE).read_bytes())
     except (OSError, jsontext.JsonTextError):
         return None
     nonce = doc.get("nonce") if isinstance(doc, dict) else None
