@@ -325,7 +325,6 @@ class ParticleFilter:
         self._w = np.empty(n, F32)
         self._ll = np.empty(n + self.model.n_probes, F32)
         self._tmp = np.empty(n, F32)
-        self._since = [0.0, 0.0, 0.0]  # odometry since the last update, its start's frame
         self._resampler = Resampler(n, n, fo.resampling)
         self._units_stale = True
         self.motion = MotionModel(
@@ -559,7 +558,6 @@ class ParticleFilter:
         self._jump_var_m2 = 0.0
         self._jump_due = False
         self._belief_ok = False
-        self._since[0] = self._since[1] = self._since[2] = 0.0
         self.scan_lag.clear()
 
     def _clamp(self) -> None:
@@ -585,8 +583,7 @@ class ParticleFilter:
             o = self._odo
             o[:] = compose((o[0], o[1], o[2]), (dx_m, dy_m, dtheta_rad))
         if self.options.scan_lag_fraction > 0.0:
-            o = self._since
-            o[:] = compose((o[0], o[1], o[2]), (dx_m, dy_m, dtheta_rad))
+            self.scan_lag.move(dx_m, dy_m, dtheta_rad)
         self.motion.apply(self._buf, dx_m, dy_m, dtheta_rad, self._rng)
         self._clamp()
         self._units_stale = True
@@ -644,9 +641,7 @@ class ParticleFilter:
                 o = offset.offset_db
                 values = [v - o for v in raw]
         model.set_scan_all(aps, values)
-        since = self._since
-        self.scan_lag.begin(self._buf, self._w, (since[0], since[1], since[2]))
-        since[0] = since[1] = since[2] = 0.0
+        self.scan_lag.begin(self._buf, self._w)
         if self._units_stale:
             model.units_of(self._buf[:2])
             self._units_stale = False
@@ -814,7 +809,7 @@ class ParticleFilter:
         """The estimate's heading moments for the next scan's lead (no particle pass)."""
         if self.options.scan_lag_fraction > 0.0:
             mc, ms = self.estimator.mean_heading_vector
-            self.scan_lag.note(mc, ms, self._since[2])
+            self.scan_lag.note(mc, ms)
 
     def _led(self, pose: Pose) -> Pose:
         """``pose`` moved by the scan's lead (:class:`haskond.scanlag.ScanLag`), inside the
@@ -830,7 +825,8 @@ class ParticleFilter:
         factor = self.options.cov_jump_factor
         if factor <= 0.0:
             return pose
-        if self._jump_due:  # the first estimate after an update: measure its jump
+        measured = self._jump_due
+        if measured:  # the first estimate after an update: measure its jump
             self._jump_due = False
             ox, oy, oth = self._odo
             last, self._last_est = self._last_est, (pose.x, pose.y, pose.theta, ox, oy, oth)
@@ -844,25 +840,16 @@ class ParticleFilter:
                 jy = pose.y - ey - (s * dx + c * dy)
                 j = self.options.cov_jump_memory * self._jump_var_m2
                 self._jump_var_m2 = max(j, self._jump_excess_m2(jx, jy))
-            measured = True
-        else:
-            measured = False
-        if self._jump_var_m2 <= 0.0:
-            if measured:
-                self._last_cov_xy = (
-                    float(pose.cov[0, 0]),
-                    float(pose.cov[0, 1]),
-                    float(pose.cov[1, 1]),
-                )
-            return pose
-        cov = np.array(pose.cov, dtype=np.float64)
-        extra = factor * self._jump_var_m2
-        cov[0, 0] += extra
-        cov[1, 1] += extra
-        if measured:
-            self._last_cov_xy = (float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1]))
-        converged = pose.converged and self.estimator.fits(cov)
-        return replace(pose, cov=cov, converged=converged)
+        if self._jump_var_m2 > 0.0:
+            cov = np.array(pose.cov, dtype=np.float64)
+            extra = factor * self._jump_var_m2
+            cov[0, 0] += extra
+            cov[1, 1] += extra
+            pose = replace(pose, cov=cov, converged=pose.converged and self.estimator.fits(cov))
+        if measured:  # what the next jump is judged against: the covariance reported
+            c_xy = pose.cov
+            self._last_cov_xy = (float(c_xy[0, 0]), float(c_xy[0, 1]), float(c_xy[1, 1]))
+        return pose
 
     def _jump_excess_m2(self, jx: float, jy: float) -> float:
         """The part of the squared jump ``(jx, jy)`` (m^2) the last reported covariance does

@@ -23,6 +23,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from haskond.odometry import compose
+
 F32 = np.float32
 SAMPLE = 256  # particles the cloud's mean displacement is taken from (at most about)
 
@@ -41,35 +43,39 @@ class ScanLag:
         self._s = np.empty(m, F32)
         self._w = np.empty(m, F32)
         self.lead = [0.0, 0.0]
+        self._since = (0.0, 0.0, 0.0)  # odometry since the previous scan, its start's frame
         self._moved_before = False  # the interval before the previous scan had motion
         self._noted: tuple[float, float] | None = None  # mean cos, sin at the increment's start
         self.led = 0  # scans given a lead
 
     def clear(self) -> None:
-        """No lead and no motion before (a reset belief)."""
+        """No lead and no motion since or before the previous scan (a reset belief)."""
         self.lead[0] = self.lead[1] = 0.0
+        self._since = (0.0, 0.0, 0.0)
         self._moved_before = False
         self._noted = None
 
-    def note(self, mean_cos: float, mean_sin: float, turned_rad: float) -> None:
-        """An estimate's weighted mean of cos and sin of the headings, taken ``turned_rad``
-        of odometry after the previous scan: the next :meth:`begin` uses it (turned back)
-        instead of the particles, which is exact while nothing but motion happens between."""
+    def move(self, dx_m: float, dy_m: float, dtheta_rad: float) -> None:
+        """An odometry increment (robot frame of the previous pose) since the previous scan."""
+        self._since = compose(self._since, (dx_m, dy_m, dtheta_rad))
+
+    def note(self, mean_cos: float, mean_sin: float) -> None:
+        """An estimate's weighted mean of cos and sin of the headings, taken after the
+        odometry's turn since the previous scan: the next :meth:`begin` uses it (turned
+        back) instead of the particles, which is exact while nothing but motion happens
+        between."""
+        turned_rad = self._since[2]
         c, s = math.cos(turned_rad), math.sin(turned_rad)
         self._noted = (mean_cos * c + mean_sin * s, mean_sin * c - mean_cos * s)
 
-    def begin(
-        self,
-        state: NDArray[np.float32],
-        w: NDArray[np.float32],
-        since: tuple[float, float, float],
-    ) -> None:
+    def begin(self, state: NDArray[np.float32], w: NDArray[np.float32]) -> None:
         """Before a scan is scored: the prior (``state`` rows x, y, theta; weights ``w``)
-        and the odometry ``since`` the previous scan (dx, dy m, dtheta rad, in the frame of
-        its start). Sets :attr:`lead`: from the last :meth:`note` when there was one since
-        the previous scan, else the weighted mean over every stride-th particle (about
+        and the odometry since the previous scan (:meth:`move`, then reset). Sets
+        :attr:`lead`: the headings from the last :meth:`note` when there was one since the
+        previous scan, else the weighted mean over every stride-th particle (about
         ``sample`` of them)."""
-        dx, dy, dth = since
+        dx, dy, dth = self._since
+        self._since = (0.0, 0.0, 0.0)
         moved = dx != 0.0 or dy != 0.0
         moved_before, self._moved_before = self._moved_before, moved
         noted, self._noted = self._noted, None
