@@ -505,6 +505,29 @@ def wrong_start(radio_map: Any, xy_m: np.ndarray) -> np.ndarray:
     return best[1]
 
 
+def _leaving(e: np.ndarray) -> tuple[int, bool]:
+    """Scans until the errors ``e`` (m) are first below ``LEFT_M`` (0: at once; their number
+    + 1 when never), and whether they are."""
+    ok = np.flatnonzero(e < LEFT_M)
+    return (int(ok[0]), True) if ok.size else (len(e) + 1, False)
+
+
+def _left_figures(
+    scans: list[int], left: list[bool], inside_off: list[np.ndarray]
+) -> dict[str, Any]:
+    """The leaving figures of a failure-mode case: per walk ``_leaving``'s scans and flag,
+    and the inside-95 flags of the scans still ``LEFT_M`` or more off."""
+    io = np.concatenate(inside_off) if inside_off else np.zeros(0, bool)
+    return {
+        "left_fraction": float(np.mean(left)) if left else None,
+        "scans_to_left_max": int(max(scans)) if scans else None,
+        "scans_to_left_mean": float(np.mean(scans)) if scans else None,
+        "scans_to_left": scans,
+        "off_scans": int(io.size),
+        "off_inside_95_ellipse": float(io.mean()) if io.size else None,
+    }
+
+
 def run_wrong_wing(
     radio_map: Any,
     test: Sequence[Walk],
@@ -526,23 +549,16 @@ def run_wrong_wing(
         start = (float(wx), float(wy), th, np.diag(WRONG_COV))
         r = run_walk(radio_map, walk, names, n_particles, seed, w_i, opts, start=start)
         e = r["errors"]
-        ok = np.flatnonzero(e < LEFT_M)
-        scans.append(int(ok[0]) if ok.size else len(e) + 1)
-        left.append(bool(ok.size))
+        n, ok = _leaving(e)
+        scans.append(n)
+        left.append(ok)
         offsets.append(math.hypot(wx - walk.xy_m[0, 0], wy - walk.xy_m[0, 1]))
-        off = e >= LEFT_M
-        inside_off.append(r["inside"][off])
+        inside_off.append(r["inside"][e >= LEFT_M])
         err_all.append(e)
-    io = np.concatenate(inside_off)
     return {
         "walks": len(scans),
         "start_offset_mean_m": float(np.mean(offsets)),
-        "left_fraction": float(np.mean(left)),
-        "scans_to_left_max": int(max(scans)),
-        "scans_to_left_mean": float(np.mean(scans)),
-        "scans_to_left": scans,
-        "off_scans": int(io.size),
-        "off_inside_95_ellipse": float(io.mean()) if io.size else None,
+        **_left_figures(scans, left, inside_off),
         "mean_m": float(np.concatenate(err_all).mean()),
         "left_m": LEFT_M,
     }
@@ -574,20 +590,14 @@ def run_glitch(
             start=start, glitch=(GLITCH_AT, GLITCH_M),
         )  # fmt: skip
         e = r["errors"][GLITCH_AT:]
-        ok = np.flatnonzero(e < LEFT_M)
-        scans.append(int(ok[0]) if ok.size else len(e) + 1)
-        left.append(bool(ok.size))
+        n, ok = _leaving(e)
+        scans.append(n)
+        left.append(ok)
         inside_off.append(r["inside"][GLITCH_AT:][e >= LEFT_M])
         err_after.append(e)
-    io = np.concatenate(inside_off) if inside_off else np.zeros(0, bool)
     return {
         "walks": len(scans),
-        "left_fraction": float(np.mean(left)) if left else None,
-        "scans_to_left_max": int(max(scans)) if scans else None,
-        "scans_to_left_mean": float(np.mean(scans)) if scans else None,
-        "scans_to_left": scans,
-        "off_scans": int(io.size),
-        "off_inside_95_ellipse": float(io.mean()) if io.size else None,
+        **_left_figures(scans, left, inside_off),
         "mean_m": float(np.concatenate(err_after).mean()) if err_after else None,
         "glitch_m": GLITCH_M,
         "left_m": LEFT_M,
@@ -643,15 +653,14 @@ def run_sparse_start(
         r = run_walk(holed, walk, names, n_particles, seed, w_i, opts)
         e = r["errors"]
         off = e >= LEFT_M
-        ok = np.flatnonzero(~off[h:])
-        scans.append(int(ok[0]) if ok.size else len(e) - h + 1)
-        left.append(bool(ok.size))
+        n, ok = _leaving(e[h:])
+        scans.append(n)
+        left.append(ok)
         inside_off.append(r["inside"][off])
         err_hole.append(e[:h])
         err_all.append(e)
         conf_wrong.append(off[:h] & ~r["inside"][:h])
         conv_wrong.append(off[:h] & r["converged"][:h])
-    io = np.concatenate(inside_off) if inside_off else np.zeros(0, bool)
     cat = lambda a: np.concatenate(a) if a else np.zeros(0)  # noqa: E731
     return {
         "walks": len(scans),
@@ -661,12 +670,7 @@ def run_sparse_start(
         "hole_mean_m": _fig(np.mean, cat(err_hole)),
         "hole_confident_wrong": _fig(np.mean, cat(conf_wrong)),
         "hole_converged_wrong": _fig(np.mean, cat(conv_wrong)),
-        "left_fraction": float(np.mean(left)) if left else None,
-        "scans_to_left_max": int(max(scans)) if scans else None,
-        "scans_to_left_mean": float(np.mean(scans)) if scans else None,
-        "scans_to_left": scans,
-        "off_scans": int(io.size),
-        "off_inside_95_ellipse": float(io.mean()) if io.size else None,
+        **_left_figures(scans, left, inside_off),
         "mean_m": _fig(np.mean, cat(err_all)),
         "left_m": LEFT_M,
     }
