@@ -31,27 +31,16 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:  # `bench` is a folder of the checkout, not an installed package
     sys.path.insert(0, str(ROOT))
 
+from test_failure_modes import PARTICLES, SEED, START_COV, floor5  # noqa: E402 (one case)
+
 from bench import real_uji as ru  # noqa: E402
 from bench import real_wifine as rw  # noqa: E402
 from bench import uji  # noqa: E402
 from bench.real_uji import headings, walk_odometry  # noqa: E402
 
-WALK = 2  # floor 5's third test walk (53 scans)
-PARTICLES = 300
-SEED = 1
 SCANS = 25
-START_COV = np.diag([1.0, 1.0, 0.05])  # a confident pose (m^2, m^2, rad^2)
 OFF = {"cov_jump_factor": 0.0}  # the jump memory off: the covariance without it
 JUMP_AT, BACK_AT = 257, 294  # UJI floor 3's walk, seed 0: off from the jump, back by then
-
-
-@functools.cache
-def floor5() -> tuple[RadioMap, list[str], rw.Walk]:
-    d = rw.FLOOR_DIRS[5]
-    train = rw.load("train", d)
-    names = rw.bssids(train[0].rss_dbm.shape[1])
-    pos, rss, _ = rw.cell_samples(train)
-    return RadioMap.from_samples(pos, names, rss), names, rw.load("test", d)[WALK]
 
 
 def ride(xy_m: np.ndarray, **options: Any) -> list[Pose]:

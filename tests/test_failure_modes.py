@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import math
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -181,6 +182,31 @@ def test_the_jump_memory_widens_the_covariance_after_a_jump_and_forgets_it() -> 
     assert later[-1] < 0.3 * extra[k]
 
 
+GLITCH_WALK = 6  # floor 5's 7th test walk
+GLITCH_AT = 10  # the phantom move comes before this scan
+
+
+def glitch_walk(n_scans: int, **options: Any) -> Iterator[tuple[int, ParticleFilter, float]]:
+    """Floor 5's test walk 7 from a confident start on its truth, exact odometry, and a
+    phantom 8 m forward move before scan ``GLITCH_AT``: per scan ``k`` < ``n_scans``, the
+    filter after its update and the estimate's error (m)."""
+    radio_map, names, _ = floor5()
+    walk = rw.load("test", rw.FLOOR_DIRS[5])[GLITCH_WALK]
+    _, odom = walk_odometry(walk.xy_m, None)
+    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, **options)
+    th = float(headings(walk.xy_m)[0])
+    pf.reset_gaussian(float(walk.xy_m[0, 0]), float(walk.xy_m[0, 1]), th, START_COV)
+    for k in range(n_scans):
+        if k:
+            pf.predict(*(float(v) for v in odom[k - 1]))
+        if k == GLITCH_AT:
+            pf.predict(8.0, 0.0, 0.0)  # the glitch
+        row = walk.rss_dbm[k]
+        pf.update({names[j]: float(row[j]) for j in np.flatnonzero(~np.isnan(row))})
+        pose = pf.estimate()
+        yield k, pf, math.dist((pose.x, pose.y), walk.xy_m[k])
+
+
 def test_a_wrong_lock_mid_walk_is_left_when_the_gap_statistics_learn_robustly() -> None:
     """An odometry glitch (a phantom 8 m forward move before scan 10) carries a tracked
     belief 9.5 m off on floor 5's test walk 7. By default the recovery learns the lost
@@ -191,22 +217,8 @@ def test_a_wrong_lock_mid_walk_is_left_when_the_gap_statistics_learn_robustly() 
     within 7 scans (the evidence-drop trigger off here, to test this one alone; the
     particles are the same with either estimate; the 6th scan after the glitch is 2.51 m
     off with the estimate before ``estimate_from_mean``, 3.01 m with it, the 7th 2.17 m)."""
-    radio_map, names, _ = floor5()
-    walk = rw.load("test", rw.FLOOR_DIRS[5])[6]
-    _, odom = walk_odometry(walk.xy_m, None)
-    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, recovery_learn_z=3.0, recovery_drop_z=None)
-    th = float(headings(walk.xy_m)[0])
-    pf.reset_gaussian(float(walk.xy_m[0, 0]), float(walk.xy_m[0, 1]), th, START_COV)
-    errors = []
-    for k in range(10 + 8):
-        if k:
-            pf.predict(*(float(v) for v in odom[k - 1]))
-        if k == 10:
-            pf.predict(8.0, 0.0, 0.0)  # the glitch
-        row = walk.rss_dbm[k]
-        pf.update({names[j]: float(row[j]) for j in np.flatnonzero(~np.isnan(row))})
-        pose = pf.estimate()
-        errors.append(math.dist((pose.x, pose.y), walk.xy_m[k]))
+    run = glitch_walk(10 + 8, recovery_learn_z=3.0, recovery_drop_z=None)
+    errors = [e for _, _, e in run]
     assert errors[9] < LEFT_M  # tracking before the glitch
     assert errors[10] > 8.0  # carried off
     assert min(errors[10 : 10 + 8]) < LEFT_M, [round(e, 1) for e in errors[10:]]
@@ -220,26 +232,14 @@ def test_a_wrong_lock_mid_walk_is_left_when_the_belief_s_evidence_drops() -> Non
     the plain one, which does not reach 4 here) fires on the glitch scan itself, and the
     lock is left within 5 scans (by default, ``recovery_drop_z=None``: still 5.5-9.5 m off
     20 scans later)."""
-    radio_map, names, _ = floor5()
-    walk = rw.load("test", rw.FLOOR_DIRS[5])[6]
-    _, odom = walk_odometry(walk.xy_m, None)
-    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, recovery_drop_z=3.0)
-    th = float(headings(walk.xy_m)[0])
-    pf.reset_gaussian(float(walk.xy_m[0, 0]), float(walk.xy_m[0, 1]), th, START_COV)
     errors, injected = [], []
-    for k in range(10 + 10):
-        if k:
-            pf.predict(*(float(v) for v in odom[k - 1]))
-        if k == 10:
-            pf.predict(8.0, 0.0, 0.0)  # the glitch
-        row = walk.rss_dbm[k]
-        before = pf.stats.injected
-        pf.update({names[j]: float(row[j]) for j in np.flatnonzero(~np.isnan(row))})
+    before = 0  # particles injected before the scan (predict injects none)
+    for k, pf, error in glitch_walk(10 + 10, recovery_drop_z=3.0):
         injected.append(pf.stats.injected - before)
-        if k == 10:
+        before = pf.stats.injected
+        if k == GLITCH_AT:
             assert pf.recovery.drop > 3.0  # the belief's evidence fell
-        pose = pf.estimate()
-        errors.append(math.dist((pose.x, pose.y), walk.xy_m[k]))
+        errors.append(error)
     assert errors[9] < LEFT_M  # tracking before the glitch, with no injection
     assert not any(injected[5:10])
     assert errors[10] > 8.0  # carried off ...
