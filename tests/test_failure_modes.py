@@ -41,6 +41,7 @@ SEED = 1
 START_COV = np.diag([1.0, 1.0, 0.05])  # a confident pose (m^2, m^2, rad^2)
 THIN_AT = 11  # the scan thinned (the belief has tracked the walk for 11 scans)
 JUMP_BOUND_M = 0.3  # beyond the robot's own motion (before the rule: 0.9-1.1 m here)
+BELIEF_JUMP_BOUND_M = 0.1  # the particles' weighted mean, beyond the motion
 STRETCH_JUMP_BOUND_M = 1.0  # on each scan of a stretch of them (before: up to 9 m here)
 LEFT_M = 3.0
 LEFT_WITHIN_SCANS = 5
@@ -66,10 +67,20 @@ def scan(k: int, keep: int | None = None) -> dict[str, float]:
 
 
 def start(xy_m: np.ndarray, **options: Any) -> ParticleFilter:
+    """The filter on floor 5 from a confident start at ``xy_m``. Its estimate without the
+    lead for scans that lag (``scan_lag_fraction`` 0): these tests judge where the belief
+    goes, and a lead of half a step on every estimate hides a thin scan's pull."""
     radio_map, _, walk = floor5()
+    options = {"scan_lag_fraction": 0.0, **options}
     pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, **options)
     pf.reset_gaussian(float(xy_m[0]), float(xy_m[1]), float(headings(walk.xy_m)[0]), START_COV)
     return pf
+
+
+def belief_mean(pf: ParticleFilter) -> np.ndarray:
+    """The particles' weighted mean position (m)."""
+    p, w = pf.particles.astype(np.float64), pf.weights.astype(np.float64)
+    return np.array([w @ p[:, 0], w @ p[:, 1]]) / w.sum()
 
 
 def step(pf: ParticleFilter, k: int, keep: int | None = None) -> tuple[float, float, bool]:
@@ -94,11 +105,16 @@ def test_a_near_empty_scan_does_not_move_the_belief(keep: int) -> None:
     for k in range(THIN_AT):
         x, y, _ = step(pf, k)
     before = np.array([x, y])
+    mean_before = belief_mean(pf)
     assert math.dist(before, walk.xy_m[THIN_AT - 1]) < 1.5  # tracking before the thin scan
     x, y, _ = step(pf, THIN_AT, keep)
     motion = walk.xy_m[THIN_AT] - walk.xy_m[THIN_AT - 1]
     jump = float(np.hypot(*(np.array([x, y]) - before - motion)))
     assert jump <= JUMP_BOUND_M, f"{keep} APs moved the belief {jump:.2f} m beyond the motion"
+    # the particles' own weighted mean, whatever the estimator makes of them: 0.03-0.07 m
+    # here; scored with the detection terms of the missing APs, 0.15-0.22 m
+    belief_jump = float(np.hypot(*(belief_mean(pf) - mean_before - motion)))
+    assert belief_jump <= BELIEF_JUMP_BOUND_M, f"{keep} APs: belief mean {belief_jump:.2f} m"
     assert pf.stats.thin_scans == 1
 
 
