@@ -209,7 +209,7 @@ class Localizer:
         self.parser = FrameParser()
         self.odometry = DiffDrive(geometry)
         # each scan is applied at its own measurement time (_measurement_time, _advance_to)
-        # and the pose carried to now by ahead(): the filter's own lead would count it twice
+        # and the pose carried to now by ahead(): the filter's own lag would count it twice
         self._filter_options = {**dict(filter_options or {}), "scan_lag_fraction": 0.0}
         self.filter = ParticleFilter(radio_map, n_particles, seed, **self._filter_options)
         self._seed = seed

@@ -96,19 +96,12 @@ class Estimator:
         self._tmp2 = np.empty((2, n), F32)
         self._mask = np.empty(n, bool)
         self._mom = np.empty(6, F32)
-        self._heading_vec = (0.0, 0.0)  # the last estimate's mean cos, sin of the headings
         self._mom_c = np.empty(6, F32)
         self._mom_h = np.empty(3, F32)
         self._dev = np.empty((3, n), F32)
         self._wdev = np.empty((3, n), F32)
         self._cov = np.empty((3, 3), F32)
         self._sin_coef = np.empty(2, F32)
-
-    @property
-    def mean_heading_vector(self) -> tuple[float, float]:
-        """The last estimate's weighted means of cos and sin of the particles' headings
-        (their resultant: length 1 when every heading agrees)."""
-        return self._heading_vec
 
     def reset(self) -> None:
         """Forget the last cluster centre (after a reset of the belief)."""
@@ -141,8 +134,6 @@ class Estimator:
         np.sin(b[2], out=b[4])
         mom = np.dot(b, w, out=self._mom)
         total = float(mom[5])
-        if total > 0.0:
-            self._heading_vec = (float(mom[3]) / total, float(mom[4]) / total)
         mx, my = self._inside(float(mom[0]) / total, float(mom[1]) / total)
         mth = math.atan2(float(mom[4]), float(mom[3]))
         cov = self._covariance(b, w, mx, my, mth, total)

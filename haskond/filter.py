@@ -146,14 +146,15 @@ class FilterOptions:
             the readings as they come (``docs/filter.md``: it costs UJI month 02's own
             walk accuracy).
         scan_lag_fraction: scans fed without a time may lag (a scanner sweeping its
-            channels, a phone returning cached results), and the belief, fed each scan
-            after the whole increment, then trails the robot along its path: the estimate
-            is reported this fraction of the cloud's mean displacement since the previous
-            scan ahead of the particles' (:class:`haskond.scanlag.ScanLag`; the particles
-            are not moved). 0.5 (default): scans back to back, readings spread evenly over
-            the interval; 0: off (the paper). No lead for a scan after an interval without
-            motion. :class:`haskond.core.Localizer` times each scan itself (``last seen``
-            ages, the scan's run) and sets it to 0
+            channels, a phone returning cached results): their readings were taken along
+            the motion since the previous scan, so each particle is scored for a scan where
+            its own path was this fraction of its motion since the previous scan ago (on
+            the straight line back to where it was then; :class:`haskond.scanlag.ScanLag`);
+            the particles are not moved and the estimate is theirs. 0.5 (default): scans
+            back to back, readings spread evenly over the interval; 0: off (the paper).
+            A scan after an interval without motion is scored where the particles are.
+            :class:`haskond.core.Localizer` times each scan itself (``last seen`` ages, the
+            scan's run) and sets it to 0
             (``docs/filter.md``, *Scans that lag*).
     """
 
@@ -583,7 +584,7 @@ class ParticleFilter:
             o = self._odo
             o[:] = compose((o[0], o[1], o[2]), (dx_m, dy_m, dtheta_rad))
         if self.options.scan_lag_fraction > 0.0:
-            self.scan_lag.move(dx_m, dy_m, dtheta_rad)
+            self.scan_lag.move(dx_m, dy_m)
         self.motion.apply(self._buf, dx_m, dy_m, dtheta_rad, self._rng)
         self._clamp()
         self._units_stale = True
@@ -600,6 +601,12 @@ class ParticleFilter:
         A scan sharing no AP with the map leaves the filter unchanged and returns False.
         Weights that all underflow are reset to uniform (``stats.weight_resets``).
         """
+        if not self._update(rss):
+            return False
+        self.scan_lag.keep(self._buf)
+        return True
+
+    def _update(self, rss: Mapping[str, float]) -> bool:
         model = self.model
         index = self._ap_index
         in_scan = self._in_scan
@@ -641,8 +648,10 @@ class ParticleFilter:
                 o = offset.offset_db
                 values = [v - o for v in raw]
         model.set_scan_all(aps, values)
-        self.scan_lag.begin(self._buf, self._w)
-        if self._units_stale:
+        lagged = self.scan_lag.points(self._buf)
+        if lagged is not None:  # scored where each particle's path was at the scan
+            model.units_of(lagged)  # the particles' own units stay stale (they moved)
+        elif self._units_stale:
             model.units_of(self._buf[:2])
             self._units_stale = False
         thin = self._thin(k)
@@ -794,31 +803,13 @@ class ParticleFilter:
                 )
             )
             self._belief_ok = pose.converged  # lets a converged belief teach the RSS offset
-            pose = self._led(pose)
-            self._note_headings()
             return pose if self._only_floor is None else replace(pose, floor=self._only_floor)
         best, w_best = floors.majority(self._w)
         pose = self._widened(
             self.estimator.estimate(self._buf, w_best, self.ess, self._travel_m, self._still_scans)
         )
         self._belief_ok = pose.converged
-        self._note_headings()
-        return replace(self._led(pose), floor=int(floors.ids[best]))
-
-    def _note_headings(self) -> None:
-        """The estimate's heading moments for the next scan's lead (no particle pass)."""
-        if self.options.scan_lag_fraction > 0.0:
-            mc, ms = self.estimator.mean_heading_vector
-            self.scan_lag.note(mc, ms)
-
-    def _led(self, pose: Pose) -> Pose:
-        """``pose`` moved by the scan's lead (:class:`haskond.scanlag.ScanLag`), inside the
-        bounds."""
-        lx, ly = self.scan_lag.lead
-        if lx == 0.0 and ly == 0.0:
-            return pose
-        (x0, y0), (x1, y1) = self._lo_hi
-        return replace(pose, x=min(max(pose.x + lx, x0), x1), y=min(max(pose.y + ly, y0), y1))
+        return replace(pose, floor=int(floors.ids[best]))
 
     def _widened(self, pose: Pose) -> Pose:
         """``pose`` with the jump memory (``cov_jump_factor``) on its x and y variances."""

@@ -167,6 +167,23 @@ def test_walk_accuracy_runs_end_to_end(capsys: pytest.CaptureFixture[str]) -> No
     assert result["summary"]["dead_reckoning"] == seed["dead_reckoning"]  # one seed: pooled
 
 
+def test_scan_lag_runs_end_to_end(capsys: pytest.CaptureFixture[str]) -> None:
+    scan_lag = _bench("scan_lag")
+    args = ["--seeds", "0", "1", "--scans", "16", "--particles", "500", "--lags", "0", "0.5"]
+    assert scan_lag.main([*args, "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert set(result["lags"]) == {"0", "0.5"}
+    for row in result["lags"].values():
+        assert set(row) == {"0", "0.5"}
+        for fig in row.values():
+            assert fig["n"] == 2 * (16 - 5) and 0 <= fig["mean_m"] <= fig["p95_m"] <= 15
+    # scans half a step late: scored where they were taken, the belief keeps up
+    half = result["lags"]["0.5"]
+    assert half["0.5"]["mean_m"] < half["0"]["mean_m"]
+    # and the walks are the same walks for every setting: a path is fixed by its seed
+    np.testing.assert_array_equal(scan_lag.path(3, 10, 1.2), scan_lag.path(3, 10, 1.2))
+
+
 def test_replay_speed_runs_end_to_end() -> None:
     # A subprocess, as it is run: it times `python -m haskond replay` subprocesses itself.
     args = ["--duration", "60", "--particles", "200", "--json"]

@@ -1,12 +1,12 @@
-"""The estimate's lead for scans that lag (``scan_lag_fraction``, docs/filter.md, *Scans
-that lag*): the filter reports its pose that fraction of the cloud's mean displacement since
-the previous scan ahead of the particles, which it does not move; no lead for a scan after
-an interval without motion. Expected values by hand, noise-free motion.
+"""Scans that lag (``scan_lag_fraction``, docs/filter.md, *Scans that lag*): each particle is
+scored for a scan where its own path was ``fraction`` of its motion since the previous scan
+ago (on the line back to where it was then), not where it is; the particles are not moved
+and the estimate is theirs; a scan after an interval without motion is scored where the
+particles are. Expected values by hand, noise-free motion.
 """
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 
@@ -16,109 +16,159 @@ import pytest
 from haskond.core import Localizer
 from haskond.filter import ParticleFilter
 from haskond.odometry import DEFAULT_GEOMETRY
+from haskond.scanlag import ScanLag
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:  # `bench` is a folder of the checkout, not an installed package
     sys.path.insert(0, str(ROOT))
 
-from bench.synthetic import observe, paper_world  # noqa: E402
+from bench.synthetic import grid_world, observe, paper_world  # noqa: E402
 
 EXACT = {"alpha": (0.0, 0.0, 0.0, 0.0), "roughen_m": 0.0, "roughen_rad": 0.0}
 TIGHT = np.diag([1e-10, 1e-10, 1e-10])
 
 
+def state(xs: list[float], ys: list[float]) -> np.ndarray:
+    """Particles' rows x, y, theta (heading 0) as the filter holds them."""
+    return np.array([xs, ys, [0.0] * len(xs)], dtype=np.float32)
+
+
+def test_each_particle_is_scored_the_fraction_of_its_own_way_back() -> None:
+    lag = ScanLag(3, 0.5)
+    lag.keep(state([0.0, 1.0, 2.0], [0.0, 0.0, 0.0]))  # after the previous scan
+    lag.move(1.0, 0.0)
+    assert lag.points(state([0.0, 1.0, 2.0], [0.0, 0.0, 0.0])) is None  # nothing before it
+    lag.keep(state([1.0, 2.0, 3.0], [0.0, 0.0, 0.0]))
+    lag.move(1.0, 0.0)
+    lag.move(0.0, 0.5)  # two increments since: only where each particle was counts
+    # particle 0 went 1 m along x, particle 1 turned (to +y, 2 m), particle 2 stood
+    at = lag.points(state([2.0, 2.0, 3.0], [0.0, 2.0, 0.0]))
+    assert at is not None
+    assert at[0] == pytest.approx([1.5, 2.0, 3.0])
+    assert at[1] == pytest.approx([0.0, 1.0, 0.0])
+    assert lag.lagged == 1
+    quarter = ScanLag(1, 0.25)
+    quarter.keep(state([0.0], [0.0]))
+    quarter.move(1.0, 0.0)
+    assert quarter.points(state([0.0], [0.0])) is None
+    quarter.keep(state([0.0], [0.0]))
+    quarter.move(-4.0, 0.0)  # backwards: the same rule
+    at = quarter.points(state([-4.0], [4.0]))
+    assert at is not None
+    assert at[:, 0] == pytest.approx([-3.0, 3.0])
+
+
+def test_not_after_a_stop_nor_without_motion() -> None:
+    lag = ScanLag(1, 0.5)
+    here = state([1.0], [1.0])
+    for moves, lagged in (
+        ([(1.0, 0.0)], False),  # the first move: nothing before it
+        ([], False),  # standing: the scan is where the robot is
+        ([(1.0, 0.0)], False),  # moved, but stood at the previous scan (stop and go)
+        ([(1.0, 0.0)], True),  # moving on
+        ([(0.0, 0.0)], False),  # an increment without translation is no motion
+    ):
+        for m in moves:
+            lag.move(*m)
+        assert (lag.points(here) is not None) is lagged
+        lag.keep(here)
+    lag.move(1.0, 0.0)
+    assert lag.points(here) is None  # the interval before was without motion
+    lag.keep(here)
+    lag.move(1.0, 0.0)
+    lag.clear()  # a reset: no motion since or before
+    assert lag.points(here) is None
+    off = ScanLag(1, 0.0)
+    for _ in range(3):
+        off.move(1.0, 0.0)
+        assert off.points(here) is None
+        off.keep(here)
+
+
 def two_filters(lag: float) -> tuple[ParticleFilter, ParticleFilter]:
-    """The same filter (map, seed, start at (5, 5) heading 0) without and with the lead."""
-    radio_map = paper_world(0).radio_map()
+    """The same filter (grid world, 0.5 m landmarks; seed; start around (2, 5) heading 0)
+    without and with the lag."""
+    radio_map = GRID.radio_map()
     out = []
     for f in (0.0, lag):
         pf = ParticleFilter(radio_map, 500, seed=7, scan_lag_fraction=f, **EXACT)
-        pf.reset_gaussian(5.0, 5.0, 0.0, TIGHT)
+        pf.reset_gaussian(2.0, 5.0, 0.0, np.diag([0.5, 0.5, 1e-10]))
         out.append(pf)
     return out[0], out[1]
 
 
-def step(pf: ParticleFilter, move: tuple[float, float, float], scan_seed: int) -> None:
-    world = paper_world(0)
-    pf.predict(*move)
-    pf.update(observe(world, world.landmark_index((5.0, 5.0)), np.random.default_rng(scan_seed)))
+GRID = grid_world(21, 8, seed=3)
 
 
-def lead_of(plain: ParticleFilter, led: ParticleFilter) -> tuple[float, float]:
-    a, b = plain.estimate(), led.estimate()
-    assert b.theta == pytest.approx(a.theta, abs=1e-6)  # float32 sums in another order
-    return b.x - a.x, b.y - a.y
+def scan_at(xy: tuple[float, float], seed: int) -> dict[str, float]:
+    return observe(GRID, GRID.landmark_index(xy), np.random.default_rng(seed))
 
 
-def test_the_lead_is_the_fraction_of_the_increment_in_its_start_frame() -> None:
-    plain, led = two_filters(0.5)
-    for pf in (plain, led):
-        step(pf, (0.5, 0.0, 0.0), 1)  # moving before the measured scan
-        # 1 m forward then a quarter turn, in the frame of the previous pose (heading 0):
-        # the robot moved +1 m along x; a lead along the final heading (+y) would be wrong
-        step(pf, (1.0, 0.0, math.pi / 2), 2)
-    assert np.array_equal(plain.particles, led.particles)  # the belief itself is untouched
-    assert lead_of(plain, led) == pytest.approx((0.5, 0.0), abs=1e-4)
-    # the lead stays with the belief until the next scan: a move without a scan keeps it
-    for pf in (plain, led):
-        pf.predict(0.2, 0.0, 0.0)
-    assert lead_of(plain, led) == pytest.approx((0.5, 0.0), abs=1e-4)
-    assert led.scan_lag.led == 1 and plain.scan_lag.led == 0
+def test_the_filter_scores_the_lagged_points_and_keeps_its_particles() -> None:
+    """Moving +1 m a scan, scans taken half a step back (on a landmark: 0.5 m grid): with
+    the lag the belief is weighted by where each particle was then, so it keeps up with the
+    robot; scored where the particles are, the same scans pull it back along the path."""
+    plain, lagged = two_filters(0.5)
+    start_x = np.sort(lagged.particles[:, 0].astype(np.float64))
+    for pf in (plain, lagged):
+        pf.update(scan_at((2.0, 5.0), 1))
+    err_plain, err_lag = [], []
+    for k in range(1, 7):
+        x_truth = 2.0 + k
+        for pf in (plain, lagged):
+            pf.predict(1.0, 0.0, 0.0)
+            pf.update(scan_at((x_truth - 0.5, 5.0), 10 + k))
+        err_plain.append(plain.estimate().x - x_truth)
+        err_lag.append(lagged.estimate().x - x_truth)
+    assert lagged.scan_lag.lagged == 5 and plain.scan_lag.lagged == 0
+    # from the third scan on: the plain belief trails by about the lag, the lagged one not
+    assert np.mean(err_plain[2:]) < -0.25
+    assert abs(np.mean(err_lag[2:])) < 0.15
+    # the particles are where the motion put them: each one is a start draw moved 6 m
+    moved = lagged.particles[:, 0].astype(np.float64) - 6.0
+    at = np.clip(np.searchsorted(start_x, moved), 1, len(start_x) - 1)
+    nearest = np.minimum(np.abs(start_x[at] - moved), np.abs(start_x[at - 1] - moved))
+    assert nearest.max() < 1e-4
 
 
-def test_the_lead_from_an_estimate_between_scans_is_the_same() -> None:
-    """The filter takes the headings from the last estimate when there was one since the
-    previous scan (turned back by the odometry after it), else from the particles."""
-    plain, led, noted = (*two_filters(0.5), two_filters(0.5)[1])
-    for pf in (plain, led, noted):
-        step(pf, (0.5, 0.0, 0.0), 1)
-    noted.estimate()
-    noted.predict(0.4, 0.0, math.pi / 2)
-    noted.estimate()  # after a quarter turn: its headings are turned back for the lead
-    noted.predict(0.6, 0.0, 0.0)  # in the turned frame: +y
-    for pf in (plain, led):
-        pf.predict(0.4, 0.0, math.pi / 2)
-        pf.predict(0.6, 0.0, 0.0)
-    world = paper_world(0)
-    for pf in (plain, led, noted):
-        pf.update(observe(world, world.landmark_index((5.0, 5.0)), np.random.default_rng(2)))
-    # 0.4 m along x, then 0.6 m along y: half of it
-    assert lead_of(plain, led) == pytest.approx((0.2, 0.3), abs=1e-4)
-    # the extra estimates move the estimator's own search start (so its estimate), not the
-    # particles or the lead
-    assert np.array_equal(plain.particles, noted.particles)
-    assert noted.scan_lag.lead == pytest.approx(led.scan_lag.lead, abs=1e-6)
-    assert led.scan_lag.lead == pytest.approx([0.2, 0.3], abs=1e-4)
+def test_a_reset_forgets_where_the_particles_were() -> None:
+    _, pf = two_filters(0.5)
+    pf.update(scan_at((2.0, 5.0), 1))
+    for k in (1, 2):
+        pf.predict(1.0, 0.0, 0.0)
+        pf.update(scan_at((2.0 + k, 5.0), 1 + k))
+    assert pf.scan_lag.lagged == 1
+    pf.reset_gaussian(8.0, 8.0, 0.0, TIGHT)
+    pf.predict(0.5, 0.0, 0.0)
+    pf.update(scan_at((8.5, 8.0), 5))
+    # the first scan after a reset is scored where the particles are (their place before
+    # the reset is another belief's)
+    assert pf.scan_lag.lagged == 1
+    assert pf.estimate().x == pytest.approx(8.5, abs=1e-3)
+    pf.predict(0.5, 0.0, 0.0)
+    pf.update(scan_at((8.5, 8.0), 6))
+    assert pf.scan_lag.lagged == 2
 
 
-def test_no_lead_without_motion_since_or_before_the_last_scan() -> None:
-    plain, led = two_filters(0.5)
-    for pf in (plain, led):
-        step(pf, (1.0, 0.0, 0.0), 1)  # the first move: nothing before it
-    assert lead_of(plain, led) == (0.0, 0.0)
-    for pf in (plain, led):
-        step(pf, (0.0, 0.0, 0.0), 2)  # standing: the scan is where the robot is
-    assert lead_of(plain, led) == (0.0, 0.0)
-    for pf in (plain, led):
-        step(pf, (1.0, 0.0, 0.0), 3)  # moved, but stood at the previous scan (stop and go)
-    assert lead_of(plain, led) == (0.0, 0.0)
-    for pf in (plain, led):
-        step(pf, (1.0, 0.0, 0.0), 4)  # moving on: now it leads
-    assert lead_of(plain, led) == pytest.approx((0.5, 0.0), abs=1e-4)
-
-
-def test_the_lead_scales_with_the_fraction_and_a_reset_clears_it() -> None:
-    plain, led = two_filters(0.25)
-    for pf in (plain, led):
-        step(pf, (0.0, -1.0, 0.0), 1)
-        step(pf, (0.0, -2.0, 0.0), 2)  # 2 m to the right of heading 0: -y
-    assert lead_of(plain, led) == pytest.approx((0.0, -0.5), abs=1e-4)
-    for pf in (plain, led):
-        pf.reset_gaussian(5.0, 5.0, 0.0, TIGHT)
-    assert lead_of(plain, led) == pytest.approx((0.0, 0.0), abs=1e-9)
-    for pf in (plain, led):  # and the motion before: the first move after it has no lead
-        step(pf, (0.0, -2.0, 0.0), 3)
-    assert lead_of(plain, led) == pytest.approx((0.0, 0.0), abs=1e-9)
+def test_a_scan_after_a_lagged_one_without_motion_is_scored_where_the_particles_are() -> None:
+    """Two scans at one stop: the second is scored at the particles, not at the points the
+    lagged one was scored at (the same as after a zero odometry increment)."""
+    radio_map = GRID.radio_map()
+    pair = []
+    for zero_predict in (False, True):
+        pf = ParticleFilter(radio_map, 500, seed=7, resample_threshold=0.0, recovery="off", **EXACT)
+        pf.reset_gaussian(2.0, 5.0, 0.0, np.diag([0.5, 0.5, 1e-10]))
+        pf.update(scan_at((2.0, 5.0), 1))
+        for k in (1, 2):
+            pf.predict(1.0, 0.0, 0.0)
+            pf.update(scan_at((1.5 + k, 5.0), 1 + k))
+        assert pf.scan_lag.lagged == 1 and pf.stats.resamples == 0
+        if zero_predict:
+            pf.predict(0.0, 0.0, 0.0)
+        pf.update(scan_at((4.0, 5.0), 9))
+        pair.append(pf.estimate())
+    assert pair[0].x == pytest.approx(pair[1].x, abs=1e-6)
+    assert pair[0].y == pytest.approx(pair[1].y, abs=1e-6)
 
 
 def test_the_fraction_is_checked_and_the_paper_has_none() -> None:
@@ -130,7 +180,7 @@ def test_the_fraction_is_checked_and_the_paper_has_none() -> None:
     assert ParticleFilter(radio_map, 10, seed=1).options.scan_lag_fraction == 0.5
 
 
-def test_the_localizer_times_scans_itself_so_its_filter_has_no_lead() -> None:
+def test_the_localizer_times_scans_itself_so_its_filter_has_no_lag() -> None:
     radio_map = paper_world(0).radio_map()
     loc = Localizer(
         radio_map, DEFAULT_GEOMETRY, n_particles=50, seed=1,
