@@ -67,11 +67,9 @@ def scan(k: int, keep: int | None = None) -> dict[str, float]:
 
 
 def start(xy_m: np.ndarray, **options: Any) -> ParticleFilter:
-    """The filter on floor 5 from a confident start at ``xy_m``. Its estimate without the
-    lead for scans that lag (``scan_lag_fraction`` 0): these tests judge where the belief
-    goes, and a lead of half a step on every estimate hides a thin scan's pull."""
+    """The filter on floor 5 from a confident start at ``xy_m`` (default options but
+    ``options``)."""
     radio_map, _, walk = floor5()
-    options = {"scan_lag_fraction": 0.0, **options}
     pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, **options)
     pf.reset_gaussian(float(xy_m[0]), float(xy_m[1]), float(headings(walk.xy_m)[0]), START_COV)
     return pf
@@ -111,8 +109,9 @@ def test_a_near_empty_scan_does_not_move_the_belief(keep: int) -> None:
     motion = walk.xy_m[THIN_AT] - walk.xy_m[THIN_AT - 1]
     jump = float(np.hypot(*(np.array([x, y]) - before - motion)))
     assert jump <= JUMP_BOUND_M, f"{keep} APs moved the belief {jump:.2f} m beyond the motion"
-    # the particles' own weighted mean, whatever the estimator makes of them: 0.03-0.07 m
-    # here; scored with the detection terms of the missing APs, 0.15-0.22 m
+    # the particles' own weighted mean, whatever the estimator makes of them: 0.02-0.05 m
+    # here; scored with the detection terms of the missing APs, over 0.1 m
+    # (scripts/mutation-check: thin-scan-keeps-misses)
     belief_jump = float(np.hypot(*(belief_mean(pf) - mean_before - motion)))
     assert belief_jump <= BELIEF_JUMP_BOUND_M, f"{keep} APs: belief mean {belief_jump:.2f} m"
     assert pf.stats.thin_scans == 1
