@@ -42,6 +42,10 @@ START_COV = np.diag([1.0, 1.0, 0.05])  # a confident pose (m^2, m^2, rad^2)
 THIN_AT = 11  # the scan thinned (the belief has tracked the walk for 11 scans)
 JUMP_BOUND_M = 0.3  # beyond the robot's own motion (before the rule: 0.9-1.1 m here)
 BELIEF_JUMP_BOUND_M = 0.1  # the particles' weighted mean, beyond the motion
+# Scored where the particles are. With the default lag (0.5) the glitch below is left
+# within 3 scans without either recovery option (9.6, 8.8, 3.5, 1.3 m), so it could not
+# tell a trigger from the lag.
+NO_LAG = {"scan_lag_fraction": 0.0}
 STRETCH_JUMP_BOUND_M = 1.0  # on each scan of a stretch of them (before: up to 9 m here)
 LEFT_M = 3.0
 LEFT_WITHIN_SCANS = 5
@@ -67,10 +71,12 @@ def scan(k: int, keep: int | None = None) -> dict[str, float]:
 
 
 def start(xy_m: np.ndarray, **options: Any) -> ParticleFilter:
-    """The filter on floor 5 from a confident start at ``xy_m`` (default options but
-    ``options``)."""
+    """The filter on floor 5 from a confident start at ``xy_m``, its scans scored where the
+    particles are (``scan_lag_fraction`` 0, :data:`NO_LAG`): these tests isolate the
+    failure-mode rules, and their figures are of that belief (the default's are in
+    ``bench/real_wifine.py --parts failure_modes``)."""
     radio_map, _, walk = floor5()
-    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, **options)
+    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, **{**NO_LAG, **options})
     pf.reset_gaussian(float(xy_m[0]), float(xy_m[1]), float(headings(walk.xy_m)[0]), START_COV)
     return pf
 
@@ -109,9 +115,8 @@ def test_a_near_empty_scan_does_not_move_the_belief(keep: int) -> None:
     motion = walk.xy_m[THIN_AT] - walk.xy_m[THIN_AT - 1]
     jump = float(np.hypot(*(np.array([x, y]) - before - motion)))
     assert jump <= JUMP_BOUND_M, f"{keep} APs moved the belief {jump:.2f} m beyond the motion"
-    # the particles' own weighted mean, whatever the estimator makes of them: 0.02-0.05 m
-    # here; scored with the detection terms of the missing APs, over 0.1 m
-    # (scripts/mutation-check: thin-scan-keeps-misses)
+    # the particles' own weighted mean, whatever the estimator makes of them: 0.03-0.07 m
+    # here; scored with the detection terms of the missing APs, 0.15-0.22 m
     belief_jump = float(np.hypot(*(belief_mean(pf) - mean_before - motion)))
     assert belief_jump <= BELIEF_JUMP_BOUND_M, f"{keep} APs: belief mean {belief_jump:.2f} m"
     assert pf.stats.thin_scans == 1
@@ -202,13 +207,13 @@ GLITCH_AT = 10  # the phantom move comes before this scan
 
 
 def glitch_walk(n_scans: int, **options: Any) -> Iterator[tuple[int, ParticleFilter, float]]:
-    """Floor 5's test walk 7 from a confident start on its truth, exact odometry, and a
-    phantom 8 m forward move before scan ``GLITCH_AT``: per scan ``k`` < ``n_scans``, the
-    filter after its update and the estimate's error (m)."""
+    """Floor 5's test walk 7 from a confident start on its truth (:data:`NO_LAG`), exact
+    odometry, and a phantom 8 m forward move before scan ``GLITCH_AT``: per scan ``k`` <
+    ``n_scans``, the filter after its update and the estimate's error (m)."""
     radio_map, names, _ = floor5()
     walk = rw.load("test", rw.FLOOR_DIRS[5])[GLITCH_WALK]
     _, odom = walk_odometry(walk.xy_m, None)
-    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, **options)
+    pf = ParticleFilter(radio_map, PARTICLES, seed=SEED, **{**NO_LAG, **options})
     th = float(headings(walk.xy_m)[0])
     pf.reset_gaussian(float(walk.xy_m[0, 0]), float(walk.xy_m[0, 1]), th, START_COV)
     for k in range(n_scans):
