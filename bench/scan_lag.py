@@ -28,8 +28,9 @@ import numpy as np
 
 from bench.common import emit, parser
 from bench.real_uji import walk_odometry
-from bench.synthetic import AREA_M, grid_world, observe
+from bench.synthetic import AREA_M, SyntheticWorld, grid_world, observe
 from haskond.filter import ParticleFilter
+from haskond.radiomap import RadioMap
 
 WORLD_SEED = 0
 SKIP = 5
@@ -59,11 +60,16 @@ def path(seed: int, scans: int, step_m: float) -> np.ndarray:
 
 
 def run_walk(
-    seed: int, lag: float, fraction: float, scans: int, step_m: float, n: int
+    world: SyntheticWorld,
+    radio_map: RadioMap,
+    seed: int,
+    lag: float,
+    fraction: float,
+    scans: int,
+    step_m: float,
+    n: int,
 ) -> list[float]:
-    """Errors (m) of one walk from its 6th scan."""
-    world = grid_world(21, 8, seed=WORLD_SEED)
-    radio_map = world.radio_map()
+    """Errors (m) of one walk on ``world`` (its ``radio_map``) from its 6th scan."""
     xy = path(seed, scans, step_m)
     _, odom = walk_odometry(xy, np.random.default_rng([seed, 12]))
     scan_rng = np.random.default_rng([seed, 13])
@@ -83,11 +89,14 @@ def run_walk(
 def run(
     seeds: list[int], lags: list[float], fractions: list[float], scans: int, step_m: float, n: int
 ) -> dict[str, Any]:
+    world = grid_world(21, 8, seed=WORLD_SEED)
+    radio_map = world.radio_map()
     out: dict[str, Any] = {}
     for lag in lags:
         row = out.setdefault(f"{lag:g}", {})
         for fraction in fractions:
-            e = np.array([x for s in seeds for x in run_walk(s, lag, fraction, scans, step_m, n)])
+            walks = [run_walk(world, radio_map, s, lag, fraction, scans, step_m, n) for s in seeds]
+            e = np.concatenate(walks)
             row[f"{fraction:g}"] = {
                 "mean_m": float(e.mean()),
                 "p95_m": float(np.percentile(e, 95)),

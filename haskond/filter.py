@@ -583,8 +583,7 @@ class ParticleFilter:
         if self.options.cov_jump_factor > 0.0:
             o = self._odo
             o[:] = compose((o[0], o[1], o[2]), (dx_m, dy_m, dtheta_rad))
-        if self.options.scan_lag_fraction > 0.0:
-            self.scan_lag.move(dx_m, dy_m)
+        self.scan_lag.move(dx_m, dy_m)
         self.motion.apply(self._buf, dx_m, dy_m, dtheta_rad, self._rng)
         self._clamp()
         self._units_stale = True
